@@ -1,0 +1,42 @@
+"""misco-jax: EvoGym-faithful soft-robot simulation, population PPO and MISCO co-design in JAX.
+
+Importing the package (1) enables JAX's float64 support (`jax_enable_x64`), which the simulator needs
+for EvoGym parity (networks and optimiser state stay float32 explicitly), and (2) unless
+MISCO_JAX_ALLOW_FMA=1 is set, adds `--xla_cpu_max_isa=AVX` to XLA_FLAGS before JAX starts its CPU
+backend. XLA's CPU compiler otherwise contracts a*b+c into fused multiply-adds, whose different
+rounding breaks bit-level agreement with EvoGym's C++ build; exactly aligned contacts (a body
+landing flush on a voxel boundary) then resolve differently and trajectories drift apart."""
+import os
+import sys
+import warnings
+
+
+def _backend_started() -> bool:
+    if "jax" not in sys.modules:
+        return False
+    try:
+        from jax._src import xla_bridge
+        return bool(getattr(xla_bridge, "_backends", {}))
+    except Exception:  # private API moved: assume not started
+        return False
+
+
+if os.environ.get("MISCO_JAX_ALLOW_FMA", "0") != "1" and "xla_cpu_max_isa" not in os.environ.get("XLA_FLAGS", ""):
+    if _backend_started():
+        warnings.warn("misco_jax was imported after JAX started its backend, so XLA may fuse multiply-adds "
+                      "and float64 parity with EvoGym is no longer bit-level; import misco_jax first or set "
+                      "XLA_FLAGS=--xla_cpu_max_isa=AVX", RuntimeWarning, stacklevel=2)
+    else:
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_max_isa=AVX").strip()
+
+import jax  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+from misco_jax.envs.env import Env, EnvParams, EnvState, make  # noqa: E402
+from misco_jax.envs.replay import replay  # noqa: E402
+from misco_jax.envs.tasks import TASKS  # noqa: E402
+from misco_jax.sim.scene import Capacity  # noqa: E402
+
+__all__ = ["Env", "EnvParams", "EnvState", "make", "replay", "TASKS", "Capacity"]
+__version__ = "0.1.0"

@@ -1,0 +1,1 @@
+"""EvoGym tasks as functional environments, and the replay parity contract."""

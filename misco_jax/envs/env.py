@@ -1,0 +1,233 @@
+"""gymnax-style functional environments over the EvoGym simulator; the body is data in `params`."""
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from misco_jax.envs import observations as ob
+from misco_jax.envs.tasks import INSTABILITY_PENALTY, Snapshot, TaskSpec, catcher_layout, get_task
+from misco_jax.sim.physics import SimState, env_substeps
+from misco_jax.sim.scene import Capacity, SimBody, Terrain, build_terrain, compile_body_arrays
+
+ACTION_LOW, ACTION_HIGH = 0.6, 1.6
+PRECISIONS = {"float64": jnp.float64, "float32": jnp.float32}
+
+
+@struct.dataclass
+class EnvParams:
+    """Everything that varies without recompiling: the body (batched with vmap) and the world."""
+
+    body: SimBody
+    terrain: Terrain
+
+
+@struct.dataclass
+class EnvState:
+    sim: SimState
+    step: jnp.ndarray  # () int32 env steps taken in this episode
+    layout: jnp.ndarray  # () int32 world layout (Catcher's random offsets)
+    flips: jnp.ndarray  # () int32 Flipper's flip counter
+    overflow: jnp.ndarray  # () bool, sticky: a contact buffer overflowed this episode
+
+
+@dataclasses.dataclass(frozen=True)
+class Env:
+    """One EvoGym task at a fixed capacity and precision. Hashable, so it can be a static argument.
+
+    Observations are padded to `obs_size`: [head, x of P points, y of P points, tail] with P the point
+    capacity; `obs_mask(params)` marks the real entries, which in order are EvoGym's observation.
+    Actions are padded to `action_size` (one slot per cell of the capacity box); `action_mask`."""
+
+    task_name: str = "Walker-v0"
+    capacity: Capacity = Capacity()
+    precision: str = "float64"
+
+    def __post_init__(self):
+        get_task(self.task_name)
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {self.precision!r}")
+
+    # ----------------------------------------------------------------- static description
+    @property
+    def task(self) -> TaskSpec:
+        return get_task(self.task_name)
+
+    @property
+    def dtype(self):
+        return PRECISIONS[self.precision]
+
+    @property
+    def max_steps(self) -> int:
+        return self.task.max_steps
+
+    @property
+    def robot_points(self) -> int:
+        return self.capacity.points
+
+    @property
+    def obs_size(self) -> int:
+        return self.task.head_size + 2 * self.robot_points + self.task.tail_size
+
+    @property
+    def action_size(self) -> int:
+        return self.capacity.cells
+
+    @functools.cached_property
+    def world(self):
+        return self.task.world()
+
+    @functools.cached_property
+    def terrain(self) -> Terrain:
+        return build_terrain(self.world)
+
+    # ----------------------------------------------------------------- host-side construction
+    def _cast(self, tree):
+        def cast(x):
+            x = jnp.asarray(x)
+            return x.astype(self.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+        return jax.tree.map(cast, tree)
+
+    def make_params(self, body, start=None) -> EnvParams:
+        """Params for one body (validated; ValueError names the problem). `start` overrides (x, y)."""
+        arrays = compile_body_arrays(body, self.world, self.capacity, start)
+        return EnvParams(body=self._cast(SimBody(**arrays)), terrain=self._cast(self.terrain))
+
+    def make_batch_params(self, bodies) -> EnvParams:
+        """Params for a list of bodies: body fields get a leading batch axis, the terrain does not."""
+        arrays = [compile_body_arrays(b, self.world, self.capacity) for b in bodies]
+        if not arrays:
+            raise ValueError("make_batch_params needs at least one body")
+        stacked = SimBody(**{k: np.stack([a[k] for a in arrays]) for k in arrays[0]})
+        return EnvParams(body=self._cast(stacked), terrain=self._cast(self.terrain))
+
+    @staticmethod
+    def batch_axes() -> EnvParams:
+        """`in_axes` for vmapping over params from `make_batch_params`."""
+        return EnvParams(body=0, terrain=None)
+
+    def obs_mask(self, params: EnvParams) -> jnp.ndarray:
+        head, tail = self.task.head_size, self.task.tail_size
+        pts = jnp.arange(self.robot_points) < params.body.n_robot_points
+        return jnp.concatenate([jnp.ones(head, bool), pts, pts, jnp.ones(tail, bool)])
+
+    def action_mask(self, params: EnvParams) -> jnp.ndarray:
+        return params.body.actuator_mask
+
+    def pad_action(self, action, params: EnvParams) -> np.ndarray:
+        """Host-side: check an unpadded EvoGym action against the body and pad it."""
+        a = np.asarray(action, dtype=np.float64)
+        n = int(params.body.n_actuators)
+        if a.ndim != 1 or a.shape[0] != n:
+            raise ValueError(f"action must be a vector of length {n} (one entry per actuator of this body), "
+                             f"got shape {a.shape}")
+        out = np.ones(self.action_size)
+        out[:n] = a
+        return out
+
+    # ----------------------------------------------------------------- pure functions
+    def _snapshot(self, sim: SimState, params: EnvParams, layout) -> Snapshot:
+        body, task = params.body, self.task
+        pr = self.robot_points
+        mask = body.point_mask[:pr]
+        rpos, rvel = sim.pos[:pr], sim.vel[:pr]
+        robot_com_vox = ob.com_voxels(rpos, mask)
+        robot_com = robot_com_vox * 0.1
+        robot_ort = ob.orientation(rpos, body.robot_init, mask) if task.robot_orientation else None
+        pkg_com = pkg_vcom = pkg_ort = floor = None
+        if task.has_package:
+            ppos, pvel = sim.pos[pr:], sim.vel[pr:]
+            pmask = body.point_mask[pr:]
+            pkg_com, pkg_vcom = ob.com(ppos, pmask), ob.com(pvel, pmask)
+            if task.package_orientation:
+                ref = params.terrain.dynamic_init[layout].astype(ppos.dtype)
+                pkg_ort = ob.orientation(ppos, ref, pmask)
+        if task.floor_reach:
+            floor = ob.floor_sensor(robot_com_vox, params.terrain.points[layout], task.floor_reach)
+        return Snapshot(robot_com, ob.com(rvel, mask), robot_ort, pkg_com, pkg_vcom, pkg_ort, floor,
+                        robot_com_vox)
+
+    def _observe(self, snap: Snapshot, sim: SimState, params: EnvParams) -> jnp.ndarray:
+        pr = self.robot_points
+        mask = params.body.point_mask[:pr]
+        rx, ry = ob.relative_positions(sim.pos[:pr], mask, snap.robot_com_voxels)
+        parts = self.task.head(snap) + [rx, ry] + self.task.tail(snap)
+        return jnp.concatenate([jnp.atleast_1d(p) for p in parts]).astype(self.dtype)
+
+    def _initial_state(self, layout, params: EnvParams) -> EnvState:
+        init = params.body.robot_init
+        dyn = params.terrain.dynamic_init[layout].astype(init.dtype)
+        pos = jnp.concatenate([init, dyn])
+        zeros = jnp.zeros_like(pos)
+        return EnvState(sim=SimState(pos, zeros, zeros), step=jnp.int32(0), layout=jnp.int32(layout),
+                        flips=jnp.int32(0), overflow=jnp.array(False))
+
+    def draw_layout(self, key) -> jnp.ndarray:
+        """Catcher's random offsets (dx in -6..4, then dy in 0..5) from the key; 0 for other tasks."""
+        n = self.terrain.layout_offsets.shape[0]
+        if n == 1:
+            return jnp.int32(0)
+        kx, ky = jax.random.split(key)
+        ox = jax.random.randint(kx, (), -6, 5)
+        oy = jax.random.randint(ky, (), 0, 6)
+        return ((ox + 6) * 6 + oy).astype(jnp.int32)
+
+    def reset_to_layout(self, layout, params: EnvParams):
+        state = self._initial_state(layout, params)
+        obs = self._observe(self._snapshot(state.sim, params, layout), state.sim, params)
+        return obs, state
+
+    def reset(self, key, params: EnvParams):
+        """(obs, state) at the start of an episode. Catcher's layout is drawn from `key`."""
+        return self.reset_to_layout(self.draw_layout(key), params)
+
+    def step_no_reset(self, state: EnvState, action, params: EnvParams):
+        """One env step without auto-reset: (obs, state, reward, terminated, info).
+
+        Non-finite actions: NaN becomes 1.0 (the rest length), +-inf clips to 1.6 / 0.6, and
+        info['nonfinite_action'] is set, so no NaN ever reaches the state."""
+        action = jnp.asarray(action, self.dtype)
+        nonfinite = jnp.any(~jnp.isfinite(action) & params.body.actuator_mask)
+        action = jnp.clip(jnp.where(jnp.isnan(action), 1.0, action), ACTION_LOW, ACTION_HIGH)
+        pre = self._snapshot(state.sim, params, state.layout)
+        sim, aborted, overflow = env_substeps(state.sim, action, params.body, params.terrain, state.layout,
+                                              self.capacity)
+        post = self._snapshot(sim, params, state.layout)
+        reward, terminated, flips = self.task.reward(pre, post, state.flips)
+        reward = reward + jnp.where(aborted, INSTABILITY_PENALTY, 0.0)
+        terminated = terminated | aborted
+        obs = self._observe(post, sim, params)
+        new_state = EnvState(sim=sim, step=state.step + 1, layout=state.layout, flips=flips,
+                             overflow=state.overflow | overflow)
+        info = {"unstable": aborted, "contact_overflow": new_state.overflow, "nonfinite_action": nonfinite}
+        return obs, new_state, reward.astype(self.dtype), terminated, info
+
+    def step(self, key, state: EnvState, action, params: EnvParams):
+        """gymnax-style step with auto-reset: (obs, state, reward, terminated, truncated, info).
+
+        `truncated` is the time limit (EvoGym's max_episode_steps), kept apart from `terminated`.
+        When the episode ends, obs and state are those of a fresh episode (layout drawn from key);
+        the last observation of the finished episode is info['final_obs']."""
+        obs, new_state, reward, terminated, info = self.step_no_reset(state, action, params)
+        truncated = (new_state.step >= self.max_steps) & ~terminated
+        done = terminated | truncated
+        reset_obs, reset_state = self.reset(key, params)
+        state_out = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, new_state)
+        obs_out = jnp.where(done, reset_obs, obs)
+        info = dict(info, final_obs=obs)
+        return obs_out, state_out, reward, terminated, truncated, info
+
+
+def make(task: str, capacity: Capacity | None = None, precision: str = "float64") -> Env:
+    """An environment for an EvoGym task name (e.g. 'Walker-v0')."""
+    return Env(task, capacity or Capacity(), precision)
+
+
+def layout_for_offset(env: Env, offset) -> int:
+    if env.terrain.layout_offsets.shape[0] == 1:
+        raise ValueError(f"{env.task_name} has no package offset (only Catcher-v0 does)")
+    return catcher_layout(offset)

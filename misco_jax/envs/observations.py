@@ -1,0 +1,81 @@
+"""EvoGym's observation helpers (model §6) on padded point arrays with masks, in sim units."""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from misco_jax.sim.physics import exact_div
+
+TRUNC_PI = 3.1415926  # EvoGym's orientation uses this truncated value (model §6.3)
+
+
+def sequential_sum(values: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """Sum over the leading axis in index order, skipping masked-out rows.
+
+    EvoGym's means are sequential sums (numpy over an F-ordered array, Eigen's rowwise sum), and at
+    t = 0 threshold tests (the floor sensor at a half-voxel COM) depend on their last bit."""
+    vals = jnp.where(mask.reshape(mask.shape + (1,) * (values.ndim - 1)), values, 0.0)
+    total = vals[0]
+    for i in range(1, vals.shape[0]):
+        total = total + vals[i]
+    return total
+
+
+def com_voxels(points: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """Mean of the masked points in voxel units, as EvoGym's Python helpers compute it."""
+    n = jnp.maximum(mask.sum(), 1).astype(points.dtype)
+    total = sequential_sum(exact_div(points, 0.1), mask)
+    return total / jnp.broadcast_to(n, total.shape)
+
+
+def com(points: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """Unweighted mean of the masked points in sim units, computed like EvoGym (voxels, then back)."""
+    return com_voxels(points, mask) * 0.1
+
+
+def relative_positions(points, mask, center_voxels):
+    """EvoGym's relpos block: all x then all y (padded slots are 0), each of length P.
+
+    Computed like EvoGym: in voxel units relative to the voxel COM, then scaled back to sim units."""
+    rel = jnp.where(mask[:, None], (exact_div(points, 0.1) - center_voxels) * 0.1, 0.0)
+    return rel[:, 0], rel[:, 1]
+
+
+def orientation(points, ref_points, mask) -> jnp.ndarray:
+    """Counter-clockwise rotation estimate in [0, 2pi) relative to the reference shape (model §6.3)."""
+    n = jnp.broadcast_to(jnp.maximum(mask.sum(), 1).astype(points.dtype), (2,))
+    c_now, c_ref = sequential_sum(points, mask) / n, sequential_sum(ref_points, mask) / n
+    r = points - c_now
+    q = ref_points - c_ref
+    m = jnp.sqrt(jnp.sum(r * r, axis=-1))
+    m0 = jnp.sqrt(jnp.sum(q * q, axis=-1))
+    r_hat = r / m[:, None]  # 0/0 -> NaN for a point at the centroid, as in EvoGym
+    q_hat = q / m0[:, None]
+    cos = jnp.sum(r_hat * q_hat, axis=-1)
+    cos = jnp.where(m * m0 < 1e-7, 0.99999, cos)
+    cos = jnp.where(cos > 1, 0.99999, cos)
+    cos = jnp.where(cos < -1, -0.99999, cos)
+    angle = jnp.sum(jnp.where(mask, jnp.arccos(cos) * m0, 0.0)) / jnp.sum(jnp.where(mask, m0, 0.0))
+    chi = jnp.sum(jnp.where(mask, r_hat[:, 0] * q_hat[:, 1] - r_hat[:, 1] * q_hat[:, 0], 0.0))
+    return jnp.where(chi > 0, 2 * TRUNC_PI - angle, angle)
+
+
+def floor_sensor(center_voxels, terrain_points, reach: int, span: float = 5.0) -> jnp.ndarray:
+    """Heights (sim units, 0..0.5) of the terrain below the body at 2*reach+1 columns (model §6.4).
+
+    `center_voxels` is the body's COM in voxel units; window edges use EvoGym's c + (k - 0.5)."""
+    c = center_voxels
+    t = exact_div(terrain_points, 0.1)
+    tx, ty = t[:, 0], t[:, 1]
+    near = (tx > c[0] - (reach + 0.5)) & (tx < c[0] + (reach + 0.5)) & (ty < c[1])
+    ks = jnp.arange(-reach, reach + 1, dtype=c.dtype)
+    lo, hi = c[0] + (ks - 0.5), c[0] + (ks + 0.5)
+    in_col = near[None, :] & (tx[None, :] > lo[:, None]) & (tx[None, :] < hi[:, None])
+    top = jnp.max(jnp.where(in_col, ty[None, :], -jnp.inf), axis=1)
+    top = jnp.where(jnp.any(in_col, axis=1), top, -span + c[1])
+    return jnp.clip(c[1] - top, 0.0, span) * 0.1
+
+
+def upright_violation(ort):
+    """DownStepper/PlatformJumper's 'flipped over' test: pi/2 < ort < 3pi/2 with Python's pi."""
+    return (ort > np.pi / 2) & (ort < 3 * np.pi / 2)

@@ -1,0 +1,1 @@
+"""Simulation: host-side body and world compilation, and the JAX physics step."""

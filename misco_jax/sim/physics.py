@@ -1,0 +1,340 @@
+"""EvoGym 2.0.0's mass-spring step (contact, RK4, clamps, instability) as pure, vmappable JAX functions."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from misco_jax.sim.scene import Capacity, SimBody, Terrain
+
+DT = 1e-4
+SUBSTEPS = 30
+GRAVITY = 110.0
+DRAG = 0.1
+RELAX = 0.006
+GLOBAL_MAX, GLOBAL_MIN, GLOBAL_GAIN = 1 + 0.25, 1 - 0.25, 0.8
+RIGID_MAX, RIGID_MIN, RIGID_GAIN = 1 + 0.03, 1 - 0.03, 0.5
+GROUND_K = 2e6 * 7
+GROUND_FRICTION = 10 * 0.2
+CONTACT_K = 3e5 * 7
+CONTACT_OFFSET = 0.005
+CONTACT_DAMPING = 140.0
+FRICTION_MU = 0.2
+FRICTION_GAIN = 150.0 * 8
+PARALLEL_EPS = 1e-4
+
+
+@struct.dataclass
+class SimState:
+    """Carried physics state: positions, integrated velocities, finite-difference velocities."""
+
+    pos: jnp.ndarray  # (Pm, 2)
+    vel: jnp.ndarray  # (Pm, 2)
+    fd_vel: jnp.ndarray  # (Pm, 2) used only by object contact (model §3.7)
+
+
+def _cross(a, b):
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _perp(v):
+    return jnp.stack([-v[..., 1], v[..., 0]], axis=-1)
+
+
+def exact_div(x, divisor: float):
+    """x / divisor as IEEE division: XLA rewrites division by a broadcast scalar into multiplication
+    by its reciprocal, which is not bit-identical to EvoGym's C++ division."""
+    return x / (divisor + 0.0 * x)
+
+
+def edge_accumulate(start: jnp.ndarray, values: jnp.ndarray, body: SimBody) -> jnp.ndarray:
+    """start - v at every edge's a end + v at its b end, added one edge at a time in EvoGym's order.
+
+    Eigen applies `F(:, a) -= v` edge by edge and then `F(:, b) += v`; the incidence slots of each
+    point are stored in that order, so this gather reproduces the C++ sums bit for bit."""
+    gathered = values[body.point_edges]  # (P, 8, 2)
+    sign = body.point_edge_sign.astype(values.dtype)[..., None]
+    acc = start
+    for j in range(gathered.shape[1]):
+        acc = acc + sign[:, j] * gathered[:, j]
+    return acc
+
+
+def actuation_targets(action: jnp.ndarray, body: SimBody) -> jnp.ndarray:
+    """Target length of every edge: L0 times the mean action of the actuators touching it (§2.2)."""
+    ids = body.edge_actuators
+    valid = ids >= 0
+    a = jnp.where(valid, action[jnp.maximum(ids, 0)], 0.0)
+    count = valid.sum(axis=1)
+    total = (0.0 + a[:, 0]) + a[:, 1]  # EvoGym sums the actions, then scales by L0 / count
+    return jnp.where(count > 0, total * (body.edge_rest / jnp.maximum(count, 1)), body.edge_rest)
+
+
+# ---------------------------------------------------------------------------------------------
+# contact (model §4): candidate cell pairs, compacted twice, then the narrow phase
+
+
+# the two sides of a cell meeting at each corner (TL: top, left; TR: top, right; BR: bottom, right;
+# BL: bottom, left), and each side's clockwise start and end corner
+_PROBE_SIDES = np.array([[0, 3], [0, 1], [2, 1], [2, 3]], dtype=np.int32)
+_SIDE_START = np.array([0, 1, 2, 3], dtype=np.int32)
+_SIDE_END = np.array([1, 2, 3, 0], dtype=np.int32)
+
+
+def _dd_pairs(capacity: Capacity, n_dynamic_cells: int):
+    """All ordered pairs of distinct moving cells, with EvoGym's multiplicity (2 within one object)."""
+    cr = capacity.cells
+    i, j = np.meshgrid(np.arange(n_dynamic_cells), np.arange(n_dynamic_cells), indexing="ij")
+    keep = i != j
+    obj = np.where(np.arange(n_dynamic_cells) < cr, 0, 1)
+    w = np.where(obj[i] == obj[j], 2.0, 1.0)
+    return i[keep].astype(np.int32), j[keep].astype(np.int32), w[keep]
+
+
+def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
+                   capacity: Capacity):
+    """Object-contact forces on the moving points, the robot's cell boxes and an overflow flag."""
+    dtype = pos.dtype
+    pm = pos.shape[0]
+    cd = body.cell_points.shape[0]
+    t_points = terrain.points[layout].astype(dtype)
+    all_pos = jnp.concatenate([pos, t_points])
+    all_vel = jnp.concatenate([fd_vel, jnp.zeros_like(t_points)])
+    all_cells = jnp.concatenate([body.cell_points, terrain.cell_points + pm])
+    all_sides = jnp.concatenate([body.cell_side_surface, terrain.cell_side_surface])
+
+    corners = pos[body.cell_points]  # (Cd, 4, 2)
+    lo, hi = corners.min(axis=1), corners.max(axis=1)
+    overlap = jnp.all((lo[:, None, :] <= hi[None, :, :]) & (hi[:, None, :] >= lo[None, :, :]), axis=-1)
+    surf = body.cell_surface
+    overlap = overlap & surf[:, None] & surf[None, :]
+
+    di, dj, dw = _dd_pairs(capacity, cd)
+    dd_mask = overlap[di, dj]
+
+    # moving cell against terrain: a window of world voxels around each moving cell (model §4.9)
+    win = capacity.window
+    anchor = jnp.floor(lo / 0.1).astype(jnp.int32) - 1  # (Cd, 2)
+    offs = jnp.arange(win, dtype=jnp.int32)
+    gx = anchor[:, 0, None, None] + offs[None, None, :]  # (Cd, 1, win)
+    gy = anchor[:, 1, None, None] + offs[None, :, None]  # (Cd, win, 1)
+    occ = terrain.occupancy[layout]
+    gh, gw = occ.shape
+    inside = (gx >= 0) & (gx < gw) & (gy >= 0) & (gy < gh)
+    sid = jnp.where(inside, occ[jnp.clip(gy, 0, gh - 1), jnp.clip(gx, 0, gw - 1)], -1).reshape(cd, -1)
+    sidc = jnp.maximum(sid, 0)
+    t_lo, t_hi = terrain.cell_lo[layout].astype(dtype)[sidc], terrain.cell_hi[layout].astype(dtype)[sidc]
+    ds_overlap = (sid >= 0) & surf[:, None] & jnp.all((lo[:, None] <= t_hi) & (hi[:, None] >= t_lo), axis=-1)
+    span = jnp.floor(hi / 0.1).astype(jnp.int32) - jnp.floor(lo / 0.1).astype(jnp.int32)
+    window_overflow = jnp.any(surf[:, None] & (span > win - 3))
+
+    dyn_ids = jnp.broadcast_to(jnp.arange(cd, dtype=jnp.int32)[:, None], sid.shape).reshape(-1)
+    st_ids = (sidc + cd).reshape(-1)
+    ds_mask = ds_overlap.reshape(-1)
+    pair_m = jnp.concatenate([jnp.asarray(di), dyn_ids, st_ids])
+    pair_r = jnp.concatenate([jnp.asarray(dj), st_ids, dyn_ids])
+    pair_w = jnp.concatenate([jnp.asarray(dw, dtype=dtype), jnp.ones(2 * ds_mask.shape[0], dtype)])
+    mask = jnp.concatenate([dd_mask, ds_mask, ds_mask])
+
+    n_pairs = mask.sum()
+    (sel,) = jnp.nonzero(mask, size=capacity.pairs, fill_value=0)
+    pvalid = jnp.arange(capacity.pairs) < n_pairs
+    m_cell, r_cell, weight = pair_m[sel], pair_r[sel], jnp.where(pvalid, pair_w[sel], 0.0)
+
+    # stage 2: each corner P of M tested against cell Rf (shared corners skipped, closed inside test)
+    m_pts = all_cells[m_cell]  # (K1, 4)
+    r_pts = all_cells[r_cell]  # (K1, 4)
+    p_pos = all_pos[m_pts]  # (K1, 4, 2)
+    r_pos = all_pos[r_pts]  # (K1, 4, 2)
+    shared = jnp.any(m_pts[:, :, None] == r_pts[:, None, :], axis=-1)  # (K1, 4)
+    rel = r_pos[:, None, :, :] - p_pos[:, :, None, :]  # (K1, 4 corners P, 4 corners of Rf, 2)
+    tl, tr, br, bl = rel[..., 0, :], rel[..., 1, :], rel[..., 2, :], rel[..., 3, :]
+    alpha, beta, gamma = _cross(tl, tr), _cross(tr, br), _cross(br, tl)
+    delta, eps = _cross(tl, bl), _cross(bl, br)
+    inside_cell = ((gamma * alpha >= 0) & (gamma * beta >= 0)) | ((gamma * delta >= 0) & (gamma * eps >= 0))
+    hit = pvalid[:, None] & ~shared & inside_cell  # (K1, 4)
+
+    n_hits = hit.sum()
+    (hsel,) = jnp.nonzero(hit.reshape(-1), size=capacity.contacts, fill_value=0)
+    hvalid = jnp.arange(capacity.contacts) < n_hits
+    pair_idx, corner = hsel // 4, hsel % 4
+    w = jnp.where(hvalid, weight[pair_idx], 0.0)
+    m_p = m_pts[pair_idx]  # (K2, 4)
+    r_p = r_pts[pair_idx]  # (K2, 4)
+    pid = jnp.take_along_axis(m_p, corner[:, None], axis=1)[:, 0]
+    P = all_pos[pid]  # (K2, 2)
+    ra = all_pos[r_p]  # (K2, 4, 2): candidate side j runs from corner j to corner j + 1 (clockwise)
+    rb = jnp.roll(ra, -1, axis=1)
+    surface = all_sides[r_cell[pair_idx]]  # (K2, 4)
+
+    # probe edges: M's two sides at corner P, in EvoGym's stored orientation (which decides the
+    # rounding of the segment parameters at exact endpoint contacts). Sides run clockwise, except that
+    # interior bottom and left sides keep their creation direction (left to right, top to bottom).
+    m_surface = all_sides[m_cell[pair_idx]]  # (K2, 4)
+    m_pos = all_pos[m_p]  # (K2, 4, 2)
+    probe_side = jnp.asarray(_PROBE_SIDES)[corner]  # (K2, 2)
+    pa_slot = jnp.asarray(_SIDE_START)[probe_side]
+    pb_slot = jnp.asarray(_SIDE_END)[probe_side]
+    flip = ~jnp.take_along_axis(m_surface, probe_side, axis=1) & (probe_side >= 2)
+    pa_slot, pb_slot = jnp.where(flip, pb_slot, pa_slot), jnp.where(flip, pa_slot, pb_slot)
+    a1 = jnp.take_along_axis(m_pos, pa_slot[:, :, None], axis=1)  # (K2, 2, 2)
+    b1 = jnp.take_along_axis(m_pos, pb_slot[:, :, None], axis=1)
+
+    # segment test of each probe edge e1 against each candidate side e2 (model §4.3)
+    d1 = b1 - a1  # (K2, 2, 2)
+    d2 = rb - ra  # (K2, 4, 2)
+    d1e, d2e = d1[:, :, None, :], d2[:, None, :, :]
+    det = -d1e[..., 0] * d2e[..., 1] + d2e[..., 0] * d1e[..., 1]  # (K2, 2, 4)
+    q = ra[:, None, :, :] - a1[:, :, None, :]
+    safe = jnp.where(jnp.abs(det) < PARALLEL_EPS, 1.0, det)
+    t = (-d2e[..., 1] * q[..., 0] + d2e[..., 0] * q[..., 1]) / safe
+    s = (-d1e[..., 1] * q[..., 0] + d1e[..., 0] * q[..., 1]) / safe
+    crosses = (jnp.abs(det) >= PARALLEL_EPS) & (t >= 0) & (t <= 1) & (s >= 0) & (s <= 1)
+    viable = surface & jnp.any(crosses, axis=1)  # (K2, 4)
+    seg_len = jnp.sqrt(jnp.sum(d2 * d2, axis=-1))
+    dist = jnp.where(seg_len < 1e-6, 1000.0,
+                     jnp.abs(_cross(d2, P[:, None, :] - ra)) / jnp.where(seg_len < 1e-6, 1.0, seg_len))
+    best = jnp.argmin(jnp.where(viable, dist, jnp.inf), axis=1)  # first minimum wins ties
+    active = hvalid & jnp.any(viable, axis=1)
+    depth = jnp.take_along_axis(dist, best[:, None], axis=1)[:, 0]
+    ea = jnp.take_along_axis(ra, best[:, None, None], axis=1)[:, 0]
+    eb = jnp.take_along_axis(rb, best[:, None, None], axis=1)[:, 0]
+    a_id = jnp.take_along_axis(r_p, best[:, None], axis=1)[:, 0]
+    b_id = jnp.take_along_axis(r_p, ((best + 1) % 4)[:, None], axis=1)[:, 0]
+
+    # penalty, damping and friction (model §4.4), in the C++ order of operations
+    nvec = _perp(eb - ea)
+    nlen = jnp.sqrt(nvec[:, 0] * nvec[:, 0] + nvec[:, 1] * nvec[:, 1])[:, None]
+    n = nvec / jnp.where(nlen > 0, nlen, 1.0)
+    normal = (n * CONTACT_K) * (CONTACT_OFFSET + depth)[:, None]
+    n_mag = jnp.sqrt(normal[:, 0] * normal[:, 0] + normal[:, 1] * normal[:, 1])
+    u_p, u_a, u_b = all_vel[pid], all_vel[a_id], all_vel[b_id]
+
+    def along_n(u):
+        return (n[:, 0] * u[:, 0] + n[:, 1] * u[:, 1])[:, None]
+
+    damp_p = ((n * -1.0) * along_n(u_p)) * CONTACT_DAMPING
+    damp_a = (n * along_n(u_a)) * CONTACT_DAMPING
+    damp_b = (n * along_n(u_b)) * CONTACT_DAMPING
+    tau = _perp(n)
+    xi = tau[:, 0] * u_p[:, 0] + tau[:, 1] * u_p[:, 1]
+    flip = xi < 0
+    tau = jnp.where(flip[:, None], -tau, tau)
+    xi = jnp.abs(xi)
+    mu_n = jnp.where(active, FRICTION_MU * n_mag, 1.0)  # unused slots must not make 0/0
+    fric = ((((FRICTION_GAIN * tau) * -1.0) * FRICTION_MU) * n_mag[:, None]) * jnp.tanh(xi / mu_n)[:, None]
+    live = active[:, None]
+    wa = w[:, None]
+    f_p = jnp.where(live, wa * ((normal + damp_p) + fric), 0.0)
+    f_a = jnp.where(live, -wa * ((normal / 2 + damp_a / 2) + fric / 2), 0.0)
+    f_b = jnp.where(live, -wa * ((normal / 2 + damp_b / 2) + fric / 2), 0.0)
+    ids = jnp.concatenate([pid, a_id, b_id])
+    forces = jnp.concatenate([f_p, f_a, f_b])
+    contact = jnp.zeros((pm, 2), dtype).at[ids].add(forces, mode="drop")  # terrain ids are >= pm
+    overflow = (n_pairs > capacity.pairs) | (n_hits > capacity.contacts) | window_overflow
+    return contact, overlap, overflow
+
+
+def instability(overlap: jnp.ndarray, body: SimBody) -> jnp.ndarray:
+    """EvoGym's self-collision detector on the start-of-substep boxes (model §4.8)."""
+    cr = body.unstable_pairs.shape[0]
+    count = jnp.sum(overlap[:cr, :cr] & body.unstable_pairs)
+    return count > body.n_surface
+
+
+# ---------------------------------------------------------------------------------------------
+# integration
+
+
+def _spring_and_body_forces(x, w, rest, contact, body: SimBody):
+    a, b = body.edge_points[:, 0], body.edge_points[:, 1]
+    d = x[a] - x[b]
+    length = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    safe = jnp.where(body.edge_mask, length, 1.0)
+    s = jnp.where(body.edge_mask, (length - rest) * body.edge_stiffness / safe, 0.0)
+    force = edge_accumulate(jnp.zeros_like(x), s[:, None] * d, body)
+    force = force + w * -DRAG
+    force = force.at[:, 1].add(-GRAVITY)
+    force = force + contact
+    y = x[:, 1]
+    normal = jnp.where(y < 0, -GROUND_K * y, 0.0)
+    fx = -GROUND_FRICTION * (normal * jnp.tanh((w[:, 0] * normal) * 0.2))
+    return force + jnp.stack([fx, normal], axis=-1)
+
+
+def _global_clamp(pos, body: SimBody):
+    a, b = body.edge_points[:, 0], body.edge_points[:, 1]
+    d = pos[a] - pos[b]
+    length = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    safe = jnp.where(body.edge_mask, length, 1.0)
+    strain = length / body.edge_rest
+    excess = jnp.where(strain > GLOBAL_MAX, length - GLOBAL_MAX * body.edge_rest,
+                       jnp.where(strain < GLOBAL_MIN, length - GLOBAL_MIN * body.edge_rest, 0.0))
+    corr = (d * jnp.where(body.edge_mask, excess / (safe * 2), 0.0)[:, None]) * GLOBAL_GAIN
+    return edge_accumulate(pos, corr, body)
+
+
+def _rigid_clamp(pos, body: SimBody):
+    """EvoGym's sequential +-3% pass on rigid cells, as waves of disjoint updates (bit-identical)."""
+
+    def one_wave(i, p):
+        items = body.wave_points[i]
+        m = body.wave_mask[i]
+        a, b = items[:, 0], items[:, 1]
+        d = p[a] - p[b]
+        length = jnp.sqrt(jnp.sum(d * d, axis=-1))
+        safe = jnp.where(m, length, 1.0)
+        strain = exact_div(length, 0.1)
+        c1 = jnp.where(strain >= RIGID_MAX, (length - 0.1 * RIGID_MAX) / (safe * 2), 0.0)
+        c2 = jnp.where(strain <= RIGID_MIN, (length - 0.1 * RIGID_MIN) / (safe * 2), 0.0)
+        c = d * jnp.where(m, c1 + c2, 0.0)[:, None]
+        return p.at[a].add(-RIGID_GAIN * c).at[b].add(RIGID_GAIN * c)
+
+    return jax.lax.fori_loop(0, body.n_waves, one_wave, pos)
+
+
+def substep(state: SimState, targets, body: SimBody, terrain: Terrain, layout, capacity: Capacity):
+    """One 1e-4 s substep in EvoGym's order (model §3.2); returns the new state and its flags."""
+    pos, vel = state.pos, state.vel
+    contact, overlap, overflow = contact_forces(pos, state.fd_vel, body, terrain, layout, capacity)
+    unstable = instability(overlap, body)
+    a, b = body.edge_points[:, 0], body.edge_points[:, 1]
+    d = pos[a] - pos[b]
+    length = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    rest = length + RELAX * (targets - length)
+
+    def f(x, w):
+        return _spring_and_body_forces(x, w, rest, contact, body)
+
+    k1x, k1v = vel * DT, f(pos, vel) * DT
+    k2x, k2v = (vel + k1v * 0.5) * DT, f(pos + k1x * 0.5, vel + k1v * 0.5) * DT
+    k3x, k3v = (vel + k2v * 0.5) * DT, f(pos + k2x * 0.5, vel + k2v * 0.5) * DT
+    k4x, k4v = (vel + k3v) * DT, f(pos + k3x, vel + k3v) * DT
+    live = body.point_mask[:, None]
+    new_pos = pos + jnp.where(live, exact_div(k1x + 2 * k2x + 2 * k3x + k4x, 6.0), 0.0)
+    new_vel = vel + jnp.where(live, exact_div(k1v + 2 * k2v + 2 * k3v + k4v, 6.0), 0.0)
+    new_pos = _rigid_clamp(_global_clamp(new_pos, body), body)
+    fd_vel = exact_div(new_pos - pos, DT)
+    finite = jnp.all(jnp.isfinite(new_pos)) & jnp.all(jnp.isfinite(new_vel))
+    return SimState(new_pos, new_vel, fd_vel), unstable | ~finite, overflow
+
+
+def env_substeps(state: SimState, action, body: SimBody, terrain: Terrain, layout, capacity: Capacity):
+    """30 substeps under one action. Returns (state, aborted, overflow).
+
+    On an instability abort EvoGym stores no snapshot; here the pre-step state is returned, which is
+    what every observation and reward of that step reads (model §3.9)."""
+    targets = actuation_targets(action, body)
+
+    def body_fn(carry, _):
+        st, aborted, overflow = carry
+        new, unstable, ovf = substep(st, targets, body, terrain, layout, capacity)
+        keep = aborted | unstable
+        st = jax.tree.map(lambda old, nw: jnp.where(keep, old, nw), st, new)
+        return (st, aborted | unstable, overflow | (ovf & ~aborted)), None
+
+    init = (state, jnp.array(False), jnp.array(False))
+    (final, aborted, overflow), _ = jax.lax.scan(body_fn, init, None, length=SUBSTEPS)
+    final = jax.tree.map(lambda old, nw: jnp.where(aborted, old, nw), state, final)
+    return final, aborted, overflow

@@ -1,0 +1,272 @@
+"""Padded, fixed-capacity device arrays for one robot body plus its world (host-built, then pure data)."""
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from misco_jax.sim.body import (ObjectTopology, as_body_grid, compile_object, max_edges, max_points,
+                                rigid_waves)
+from misco_jax.sim.world import PlacedObject
+
+POINT_DEGREE = 8  # a point is shared by at most 4 cells: 4 sides + 4 diagonals
+
+
+@dataclasses.dataclass(frozen=True)
+class Capacity:
+    """Static sizes of one compiled program: the largest body box and the contact buffers.
+
+    `pairs` bounds the box-overlapping cell pairs per substep and `contacts` the corners found inside
+    another cell; past either, the overflow flag of the state is raised (results are then no longer
+    exact). `window` is the side, in voxels, of the terrain lookup window around each moving cell."""
+
+    height: int = 5
+    width: int = 5
+    pairs: int = 256
+    contacts: int = 128
+    window: int = 5
+
+    def __post_init__(self):
+        for f in ("height", "width", "pairs", "contacts", "window"):
+            v = getattr(self, f)
+            if not isinstance(v, (int, np.integer)) or v <= 0:
+                raise ValueError(f"Capacity.{f} must be a positive integer, got {v!r}")
+        if self.window < 4:
+            raise ValueError("Capacity.window must be at least 4 voxels (a clamped cell spans up to 0.18)")
+
+    @property
+    def cells(self) -> int:
+        return self.height * self.width
+
+    @property
+    def points(self) -> int:
+        return max_points(self.height, self.width)
+
+    @property
+    def edges(self) -> int:
+        return max_edges(self.height, self.width)
+
+    @property
+    def waves(self) -> int:
+        return 4 * self.cells
+
+    @property
+    def wave_size(self) -> int:
+        return self.cells + 1
+
+
+@struct.dataclass
+class Terrain:
+    """The immobile world (surface cells, points, occupancy grid) and the start of its movable objects.
+
+    Leading axis L of the layout-dependent fields: Catcher-v0 has 66 layouts, other tasks one."""
+
+    points: jnp.ndarray  # (L, Pt, 2) terrain point positions
+    cell_points: jnp.ndarray  # (Ct, 4) terrain point ids TL, TR, BR, BL of each surface cell
+    cell_side_surface: jnp.ndarray  # (Ct, 4) bool
+    cell_lo: jnp.ndarray  # (L, Ct, 2) box of each terrain cell
+    cell_hi: jnp.ndarray  # (L, Ct, 2)
+    occupancy: jnp.ndarray  # (L, GH, GW) int32 terrain cell id or -1, world voxel (x, y) at [y, x]
+    dynamic_init: jnp.ndarray  # (L, Pd, 2) start positions of the movable non-robot objects
+    layout_offsets: jnp.ndarray  # (L, 2) int32 (dx, dy) that produced each layout
+
+
+@struct.dataclass
+class SimBody:
+    """One robot (padded) together with the task's movable objects, in one mobile index space."""
+
+    robot_init: jnp.ndarray  # (Pr, 2) robot start positions
+    point_mask: jnp.ndarray  # (Pm,) bool real points (robot then dynamic objects)
+    n_robot_points: jnp.ndarray  # () int32
+    edge_points: jnp.ndarray  # (Em, 2) int32
+    edge_rest: jnp.ndarray  # (Em,)
+    edge_stiffness: jnp.ndarray  # (Em,)
+    edge_mask: jnp.ndarray  # (Em,) bool
+    edge_actuators: jnp.ndarray  # (Em, 2) int32 action ids, -1 for none
+    point_edges: jnp.ndarray  # (Pm, 8) int32 incident edges
+    point_edge_sign: jnp.ndarray  # (Pm, 8) -1 where the point is the edge's a, +1 for b, 0 padding
+    cell_points: jnp.ndarray  # (Cd, 4) int32 mobile point ids TL, TR, BR, BL
+    cell_side_surface: jnp.ndarray  # (Cd, 4) bool
+    cell_surface: jnp.ndarray  # (Cd,) bool surface cells of real cells
+    wave_points: jnp.ndarray  # (Wn, Ws, 2) int32 rigid clamp items per wave
+    wave_mask: jnp.ndarray  # (Wn, Ws) bool
+    n_waves: jnp.ndarray  # () int32
+    unstable_pairs: jnp.ndarray  # (Cr, Cr) bool surface pairs at grid Chebyshev distance >= 2
+    n_surface: jnp.ndarray  # () int32 robot surface cells
+    actuator_mask: jnp.ndarray  # (Cr,) bool real action slots
+    n_actuators: jnp.ndarray  # () int32
+    grid: jnp.ndarray  # (H, W) int32 body, padded with 0 (for rendering and logging)
+    grid_shape: jnp.ndarray  # (2,) int32 the body's own height and width
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldSpec:
+    """Host description of a task world: static and movable objects per layout, and the robot start."""
+
+    robot_start: tuple[int, int]
+    layouts: tuple[tuple[PlacedObject, ...], ...]
+    layout_offsets: tuple[tuple[int, int], ...] = ((0, 0),)
+
+    @property
+    def dynamic_objects(self) -> tuple[PlacedObject, ...]:
+        return tuple(o for o in self.layouts[0] if not o.is_static)
+
+    @property
+    def static_objects(self) -> tuple[PlacedObject, ...]:
+        return tuple(o for o in self.layouts[0] if o.is_static)
+
+
+def _terrain_surface_tables(objs: Sequence[PlacedObject], topos: Sequence[ObjectTopology]):
+    cell_points, side_surface, cell_xy = [], [], []
+    base = 0
+    for obj, topo in zip(objs, topos):
+        h = obj.grid.shape[0]
+        surf = topo.cell_surface
+        cell_points.append(topo.cell_points[surf] + base)
+        side_surface.append(topo.cell_side_surface[surf])
+        rc = topo.cell_rc[surf]
+        cell_xy.append(np.stack([obj.x + rc[:, 1], obj.y + (h - 1 - rc[:, 0])], axis=1))
+        base += topo.n_points
+    return (np.concatenate(cell_points).astype(np.int32), np.concatenate(side_surface),
+            np.concatenate(cell_xy).astype(np.int64))
+
+
+def build_terrain(spec: WorldSpec) -> Terrain:
+    statics0 = spec.static_objects
+    topos = [compile_object(o.grid, o.connections) for o in statics0]
+    cell_points, side_surface, _ = _terrain_surface_tables(statics0, topos)
+    points, lo, hi, occ, dyn = [], [], [], [], []
+    for layout in spec.layouts:
+        statics = [o for o in layout if o.is_static]
+        pos = np.concatenate([t.positions(o.x, o.y) for o, t in zip(statics, topos)])
+        _, _, xy = _terrain_surface_tables(statics, topos)
+        corners = pos[cell_points]
+        points.append(pos)
+        lo.append(corners.min(axis=1))
+        hi.append(corners.max(axis=1))
+        occ.append(xy)
+        dynamics = [o for o in layout if not o.is_static]
+        dyn.append(np.concatenate([compile_object(o.grid, o.connections).positions(o.x, o.y) for o in dynamics])
+                   if dynamics else np.zeros((0, 2)))
+    gw = max(int(xy[:, 0].max()) for xy in occ) + 1
+    gh = max(int(xy[:, 1].max()) for xy in occ) + 1
+    grids = np.full((len(occ), gh, gw), -1, dtype=np.int32)
+    for li, xy in enumerate(occ):
+        if (xy < 0).any():
+            raise ValueError("terrain cells at negative voxel coordinates are not supported")
+        grids[li, xy[:, 1], xy[:, 0]] = np.arange(len(xy), dtype=np.int32)
+    return Terrain(
+        points=jnp.asarray(np.stack(points)),
+        cell_points=jnp.asarray(cell_points),
+        cell_side_surface=jnp.asarray(side_surface),
+        cell_lo=jnp.asarray(np.stack(lo)),
+        cell_hi=jnp.asarray(np.stack(hi)),
+        occupancy=jnp.asarray(grids),
+        dynamic_init=jnp.asarray(np.stack(dyn)),
+        layout_offsets=jnp.asarray(np.array(spec.layout_offsets, dtype=np.int32)),
+    )
+
+
+def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), start=None) -> dict:
+    """Validate a body and lay it out, with the task's movable objects, as padded numpy arrays."""
+    grid = as_body_grid(body, (capacity.height, capacity.width))
+    robot = compile_object(grid)
+    dyn_topos = [compile_object(o.grid, o.connections) for o in spec.dynamic_objects]
+    pr, er, cr = capacity.points, capacity.edges, capacity.cells
+    if robot.n_points > pr or robot.n_edges > er:  # cannot happen for connected bodies; kept as a guard
+        raise ValueError(f"body needs {robot.n_points} points / {robot.n_edges} edges, over the capacity")
+    pd = sum(t.n_points for t in dyn_topos)
+    ed = sum(t.n_edges for t in dyn_topos)
+    cd = sum(t.n_cells for t in dyn_topos)
+    pm, em, cm = pr + pd, er + ed, cr + cd
+
+    edge_points = np.zeros((em, 2), dtype=np.int32)
+    edge_points[:, 1] = 1  # padded edges join two distinct real points; their stiffness is 0
+    edge_rest = np.full(em, 0.1)
+    edge_k = np.zeros(em)
+    edge_mask = np.zeros(em, dtype=bool)
+    edge_act = np.full((em, 2), -1, dtype=np.int32)
+    cell_points = np.zeros((cm, 4), dtype=np.int32)
+    cell_side_surface = np.zeros((cm, 4), dtype=bool)
+    cell_surface = np.zeros(cm, dtype=bool)
+    point_mask = np.zeros(pm, dtype=bool)
+
+    def put(topo: ObjectTopology, p0: int, e0: int, c0: int) -> None:
+        n, e, c = topo.n_points, topo.n_edges, topo.n_cells
+        point_mask[p0:p0 + n] = True
+        edge_points[e0:e0 + e] = topo.edge_points + p0
+        edge_rest[e0:e0 + e] = topo.edge_rest
+        edge_k[e0:e0 + e] = topo.edge_stiffness
+        edge_mask[e0:e0 + e] = True
+        cell_points[c0:c0 + c] = topo.cell_points + p0
+        cell_side_surface[c0:c0 + c] = topo.cell_side_surface
+        cell_surface[c0:c0 + c] = topo.cell_surface
+
+    put(robot, 0, 0, 0)
+    edge_act[: robot.n_edges] = robot.edge_actuators
+    p0, e0, c0 = pr, er, cr
+    for t in dyn_topos:
+        put(t, p0, e0, c0)
+        p0, e0, c0 = p0 + t.n_points, e0 + t.n_edges, c0 + t.n_cells
+
+    point_edges = np.zeros((pm, POINT_DEGREE), dtype=np.int32)
+    point_sign = np.zeros((pm, POINT_DEGREE))
+    fill = np.zeros(pm, dtype=np.int64)
+    for end, sign in ((0, -1.0), (1, 1.0)):  # all `a` ends in edge order, then all `b` ends (as Eigen)
+        for e in np.nonzero(edge_mask)[0]:
+            p = edge_points[e, end]
+            point_edges[p, fill[p]] = e
+            point_sign[p, fill[p]] = sign
+            fill[p] += 1
+
+    waves = rigid_waves(robot.rigid_items)
+    n_waves = int(waves.max()) + 1 if len(waves) else 0
+    wave_points = np.zeros((capacity.waves, capacity.wave_size, 2), dtype=np.int32)
+    wave_mask = np.zeros((capacity.waves, capacity.wave_size), dtype=bool)
+    slot = np.zeros(capacity.waves, dtype=np.int64)
+    for item, wv in zip(robot.rigid_items, waves):
+        wave_points[wv, slot[wv]] = item
+        wave_mask[wv, slot[wv]] = True
+        slot[wv] += 1
+
+    rc = robot.cell_rc
+    surf = robot.cell_surface
+    unstable = np.zeros((cr, cr), dtype=bool)
+    cheb = np.abs(rc[:, None, :] - rc[None, :, :]).max(axis=2)
+    unstable[: robot.n_cells, : robot.n_cells] = (cheb >= 2) & surf[:, None] & surf[None, :]
+
+    x, y = spec.robot_start if start is None else (int(start[0]), int(start[1]))
+    robot_init = np.zeros((pr, 2))
+    robot_init[: robot.n_points] = robot.positions(x, y)
+    robot_init[robot.n_points:] = robot_init[0]  # padded points sit on a real one and never move
+
+    act_mask = np.zeros(cr, dtype=bool)
+    act_mask[: len(robot.actuator_cells)] = True
+    padded_grid = np.zeros((capacity.height, capacity.width), dtype=np.int32)
+    padded_grid[: grid.shape[0], : grid.shape[1]] = grid
+    return dict(
+        robot_init=robot_init, point_mask=point_mask, n_robot_points=np.int32(robot.n_points),
+        edge_points=edge_points, edge_rest=edge_rest, edge_stiffness=edge_k, edge_mask=edge_mask,
+        edge_actuators=edge_act, point_edges=point_edges, point_edge_sign=point_sign,
+        cell_points=cell_points, cell_side_surface=cell_side_surface, cell_surface=cell_surface,
+        wave_points=wave_points, wave_mask=wave_mask, n_waves=np.int32(n_waves),
+        unstable_pairs=unstable, n_surface=np.int32(surf.sum()), actuator_mask=act_mask,
+        n_actuators=np.int32(len(robot.actuator_cells)), grid=padded_grid,
+        grid_shape=np.array(grid.shape, dtype=np.int32),
+    )
+
+
+def compile_body(body, spec: WorldSpec, capacity: Capacity = Capacity(), start=None) -> SimBody:
+    """A validated body as device data; every body of the same capacity has the same shapes."""
+    return SimBody(**{k: jnp.asarray(v) for k, v in compile_body_arrays(body, spec, capacity, start).items()})
+
+
+def stack_bodies(bodies, spec: WorldSpec, capacity: Capacity = Capacity()) -> SimBody:
+    """Compile many bodies and stack them along a leading batch axis (for vmap)."""
+    arrays = [compile_body_arrays(b, spec, capacity) for b in bodies]
+    if not arrays:
+        raise ValueError("stack_bodies needs at least one body")
+    return SimBody(**{k: jnp.asarray(np.stack([a[k] for a in arrays])) for k in arrays[0]})
