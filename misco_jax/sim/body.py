@@ -295,3 +295,23 @@ def max_points(height: int, width: int) -> int:
 def max_edges(height: int, width: int) -> int:
     """Upper bound on the edge count: 6 per cell minus at least (cells - 1) shared sides."""
     return 5 * height * width + 1
+
+
+SAMPLER_WEIGHTS = (0.6, 0.2, 0.2, 0.2, 0.2)  # EvoGym's default (empty, rigid, soft, H-act, V-act)
+
+
+def sample_robot(rng: np.random.Generator, shape: Sequence[int] = (5, 5), weights=SAMPLER_WEIGHTS,
+                 max_tries: int = 100_000) -> np.ndarray:
+    """EvoGym's sample_robot rules: i.i.d. cells from `weights`, whole-grid rejection until the body is
+    connected and has an actuator (model §8). Uses a numpy Generator instead of Python's `random`."""
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != (5,) or np.any(w < 0) or w[3] + w[4] <= 0 or w[1:].sum() <= 0:
+        raise ValueError("weights must be 5 non-negative numbers with a non-zero actuator and non-empty weight")
+    cum = np.cumsum(w / w.sum())
+    for _ in range(max_tries):
+        rho = rng.uniform(size=tuple(shape))
+        grid = np.searchsorted(cum, rho, side="left").astype(np.int64)  # first index with rho <= cumsum
+        grid = np.minimum(grid, 4)
+        if is_connected(grid) and has_actuator(grid):
+            return grid
+    raise RuntimeError(f"sample_robot found no valid body in {max_tries} draws")

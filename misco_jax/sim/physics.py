@@ -82,14 +82,15 @@ _SIDE_START = np.array([0, 1, 2, 3], dtype=np.int32)
 _SIDE_END = np.array([1, 2, 3, 0], dtype=np.int32)
 
 
-def _dd_pairs(capacity: Capacity, n_dynamic_cells: int):
-    """All ordered pairs of distinct moving cells, with EvoGym's multiplicity (2 within one object)."""
-    cr = capacity.cells
-    i, j = np.meshgrid(np.arange(n_dynamic_cells), np.arange(n_dynamic_cells), indexing="ij")
-    keep = i != j
-    obj = np.where(np.arange(n_dynamic_cells) < cr, 0, 1)
-    w = np.where(obj[i] == obj[j], 2.0, 1.0)
-    return i[keep].astype(np.int32), j[keep].astype(np.int32), w[keep]
+def compact(mask: jnp.ndarray, size: int):
+    """Indices of the first `size` True entries of a 1-D mask (padded with 0) and the True count.
+
+    A prefix sum and a scatter: much cheaper on CPU than jnp.nonzero under vmap."""
+    m = mask.astype(jnp.int32)
+    rank = jax.lax.associative_scan(jnp.add, m) - 1
+    target = jnp.where(mask, rank, size)
+    idx = jnp.zeros(size, jnp.int32).at[target].set(jnp.arange(mask.shape[0], dtype=jnp.int32), mode="drop")
+    return idx, m.sum()
 
 
 def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
@@ -109,13 +110,12 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     overlap = jnp.all((lo[:, None, :] <= hi[None, :, :]) & (hi[:, None, :] >= lo[None, :, :]), axis=-1)
     surf = body.cell_surface
     overlap = overlap & surf[:, None] & surf[None, :]
-
-    di, dj, dw = _dd_pairs(capacity, cd)
-    dd_mask = overlap[di, dj]
+    dd_mask = (overlap & ~jnp.eye(cd, dtype=bool)).reshape(-1)  # ordered pairs (M, Rf), M != Rf
 
     # moving cell against terrain: a window of world voxels around each moving cell (model §4.9)
     win = capacity.window
-    anchor = jnp.floor(lo / 0.1).astype(jnp.int32) - 1  # (Cd, 2)
+    cell_lo = jnp.floor(exact_div(lo, 0.1)).astype(jnp.int32)
+    anchor = cell_lo - 1  # (Cd, 2)
     offs = jnp.arange(win, dtype=jnp.int32)
     gx = anchor[:, 0, None, None] + offs[None, None, :]  # (Cd, 1, win)
     gy = anchor[:, 1, None, None] + offs[None, :, None]  # (Cd, win, 1)
@@ -126,21 +126,26 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     sidc = jnp.maximum(sid, 0)
     t_lo, t_hi = terrain.cell_lo[layout].astype(dtype)[sidc], terrain.cell_hi[layout].astype(dtype)[sidc]
     ds_overlap = (sid >= 0) & surf[:, None] & jnp.all((lo[:, None] <= t_hi) & (hi[:, None] >= t_lo), axis=-1)
-    span = jnp.floor(hi / 0.1).astype(jnp.int32) - jnp.floor(lo / 0.1).astype(jnp.int32)
-    window_overflow = jnp.any(surf[:, None] & (span > win - 3))
-
-    dyn_ids = jnp.broadcast_to(jnp.arange(cd, dtype=jnp.int32)[:, None], sid.shape).reshape(-1)
-    st_ids = (sidc + cd).reshape(-1)
+    span = jnp.floor(exact_div(hi, 0.1)).astype(jnp.int32) - cell_lo
+    window_overflow = jnp.any(surf[:, None] & (span > win - 2))
     ds_mask = ds_overlap.reshape(-1)
-    pair_m = jnp.concatenate([jnp.asarray(di), dyn_ids, st_ids])
-    pair_r = jnp.concatenate([jnp.asarray(dj), st_ids, dyn_ids])
-    pair_w = jnp.concatenate([jnp.asarray(dw, dtype=dtype), jnp.ones(2 * ds_mask.shape[0], dtype)])
-    mask = jnp.concatenate([dd_mask, ds_mask, ds_mask])
 
-    n_pairs = mask.sum()
-    (sel,) = jnp.nonzero(mask, size=capacity.pairs, fill_value=0)
+    # candidates: [dynamic x dynamic | dynamic M x terrain Rf | terrain M x dynamic Rf], compacted
+    n_dd, n_ds = cd * cd, ds_mask.shape[0]
+    mask = jnp.concatenate([dd_mask, ds_mask, ds_mask])
+    sel, n_pairs = compact(mask, capacity.pairs)
     pvalid = jnp.arange(capacity.pairs) < n_pairs
-    m_cell, r_cell, weight = pair_m[sel], pair_r[sel], jnp.where(pvalid, pair_w[sel], 0.0)
+    is_dd = sel < n_dd
+    k_ds = jnp.where(sel >= n_dd + n_ds, sel - n_dd - n_ds, sel - n_dd)
+    k_ds = jnp.clip(k_ds, 0, n_ds - 1)
+    dyn_cell = k_ds // (win * win)
+    st_cell = sid.reshape(-1)[k_ds] + cd
+    terrain_is_m = sel >= n_dd + n_ds
+    m_cell = jnp.where(is_dd, sel // cd, jnp.where(terrain_is_m, st_cell, dyn_cell))
+    r_cell = jnp.where(is_dd, sel % cd, jnp.where(terrain_is_m, dyn_cell, st_cell))
+    cr = capacity.cells
+    same_object = is_dd & ((m_cell < cr) == (r_cell < cr))
+    weight = jnp.where(pvalid, jnp.where(same_object, 2.0, 1.0), 0.0).astype(dtype)
 
     # stage 2: each corner P of M tested against cell Rf (shared corners skipped, closed inside test)
     m_pts = all_cells[m_cell]  # (K1, 4)
@@ -155,8 +160,7 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     inside_cell = ((gamma * alpha >= 0) & (gamma * beta >= 0)) | ((gamma * delta >= 0) & (gamma * eps >= 0))
     hit = pvalid[:, None] & ~shared & inside_cell  # (K1, 4)
 
-    n_hits = hit.sum()
-    (hsel,) = jnp.nonzero(hit.reshape(-1), size=capacity.contacts, fill_value=0)
+    hsel, n_hits = compact(hit.reshape(-1), capacity.contacts)
     hvalid = jnp.arange(capacity.contacts) < n_hits
     pair_idx, corner = hsel // 4, hsel % 4
     w = jnp.where(hvalid, weight[pair_idx], 0.0)

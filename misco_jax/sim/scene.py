@@ -25,9 +25,9 @@ class Capacity:
 
     height: int = 5
     width: int = 5
-    pairs: int = 256
-    contacts: int = 128
-    window: int = 5
+    pairs: int = 192
+    contacts: int = 48
+    window: int = 4
 
     def __post_init__(self):
         for f in ("height", "width", "pairs", "contacts", "window"):

@@ -1,0 +1,1 @@
+"""Benchmarks: they measure speed; tests/ asserts behaviour."""

@@ -1,0 +1,147 @@
+"""Env steps per second of the batched simulator (and of EvoGym's C++ build, when it imports).
+
+    python benchmarks/sim_throughput.py --task Walker-v0 --batch 100 --precision float64 --json
+
+One env step is 30 substeps. Every env in the batch runs the same body (or --bodies), with uniform
+random actions in [0.6, 1.6] drawn from a fixed seed inside the compiled loop. Compile time is
+measured separately and not counted in the rate; at least --steps env steps are timed after a
+warm-up call. With --json the last line on stdout is one JSON object. Results are also merged into
+benchmarks/results/sim_throughput.json (keyed by machine, task, batch and precision).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import socket
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import misco_jax  # noqa: E402  (sets the XLA flags before JAX starts)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks.common import machine_name, write_result  # noqa: E402
+
+DEFAULT_BODY = [[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]]
+
+
+def make_runner(env, steps_per_call: int):
+    """One compiled program: `steps_per_call` vmapped env steps with auto-reset, reward summed in-scan."""
+    step = jax.vmap(env.step, in_axes=(0, 0, 0, env.batch_axes()))
+    mask_fn = jax.vmap(env.action_mask, in_axes=(env.batch_axes(),))
+
+    def run(key, states, params):
+        mask = mask_fn(params)
+
+        def one(carry, _):
+            key, states, total = carry
+            key, k_act, k_step = jax.random.split(key, 3)
+            batch = mask.shape[0]
+            actions = jax.random.uniform(k_act, mask.shape, env.dtype, 0.6, 1.6)
+            actions = jnp.where(mask, actions, 1.0)
+            _, states, reward, _, _, _ = step(jax.random.split(k_step, batch), states, actions, params)
+            return (key, states, total + reward.sum()), None
+
+        (key, states, total), _ = jax.lax.scan(one, (key, states, jnp.zeros((), env.dtype)), None,
+                                               length=steps_per_call)
+        return key, states, total
+
+    return jax.jit(run, donate_argnums=(1,))
+
+
+def bench_misco(task: str, batch: int, precision: str, bodies, steps: int, seed: int) -> dict:
+    env = misco_jax.make(task, precision=precision)
+    body_list = [bodies[i % len(bodies)] for i in range(batch)]
+    params = env.make_batch_params(body_list)
+    key = jax.random.PRNGKey(seed)
+    reset = jax.jit(jax.vmap(env.reset, in_axes=(0, env.batch_axes())))
+    _, states = reset(jax.random.split(key, batch), params)
+    per_call = 50
+    calls = max(1, -(-steps // per_call))
+    runner = make_runner(env, per_call)
+    t0 = time.perf_counter()
+    compiled = runner.lower(key, states, params).compile()
+    compile_s = time.perf_counter() - t0
+    key, states, total = compiled(key, states, params)  # warm-up
+    jax.block_until_ready(total)
+    times = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        key, states, total = compiled(key, states, params)
+        jax.block_until_ready(total)
+        times.append(time.perf_counter() - t0)
+    rate = batch * per_call / statistics.median(times)
+    return {"env_steps_per_s": rate, "compile_s": compile_s, "timed_env_steps": batch * per_call * calls,
+            "call_seconds_median": statistics.median(times)}
+
+
+def bench_evogym(task: str, body, steps: int, seed: int) -> float | None:
+    """EvoGym's own env in this process: env steps per second, or None if it does not import."""
+    try:
+        import gymnasium as gym
+        import evogym.envs  # noqa: F401
+    except Exception:
+        return None
+    env = gym.make(task, body=np.asarray(body))
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    n = env.action_space.shape[0]
+    actions = rng.uniform(0.6, 1.6, size=(steps, n))
+    t0 = time.perf_counter()
+    for t in range(steps):
+        _, _, terminated, truncated, _ = env.step(actions[t])
+        if terminated or truncated:
+            env.reset()
+    rate = steps / (time.perf_counter() - t0)
+    env.close()
+    return rate
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--task", default="Walker-v0", help="task name, or 'all' for the nine tasks")
+    ap.add_argument("--batch", type=int, nargs="+", default=[100])
+    ap.add_argument("--precision", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--bodies", default=None, help="JSON list of bodies, or a .json file holding one")
+    ap.add_argument("--steps", type=int, default=200, help="env steps timed per env (at least)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-evogym", action="store_true", help="skip the EvoGym comparison")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    if a.steps <= 0 or any(b <= 0 for b in a.batch):
+        ap.error("--steps and --batch must be positive")
+    bodies = [DEFAULT_BODY]
+    if a.bodies:
+        text = open(a.bodies).read() if os.path.isfile(a.bodies) else a.bodies
+        bodies = json.loads(text)
+    tasks = list(misco_jax.TASKS) if a.task == "all" else [a.task]
+    rows = []
+    for task in tasks:
+        evogym_rate = None if a.no_evogym else bench_evogym(task, bodies[0], max(a.steps, 500), a.seed)
+        for batch in a.batch:
+            r = bench_misco(task, batch, a.precision, bodies, a.steps, a.seed)
+            row = {"task": task, "batch": batch, "precision": a.precision, "device": jax.devices()[0].platform,
+                   "machine": machine_name(), **r}
+            if evogym_rate is not None:
+                row["evogym_env_steps_per_s"] = evogym_rate
+                row["ratio"] = r["env_steps_per_s"] / evogym_rate
+            rows.append(row)
+            print(f"{task:18s} batch {batch:6d} {a.precision}: {r['env_steps_per_s']:10.0f} env steps/s "
+                  f"(compile {r['compile_s']:.1f} s)"
+                  + (f", EvoGym {evogym_rate:.0f}/s, ratio {row['ratio']:.2f}" if evogym_rate else ""),
+                  file=sys.stderr, flush=True)
+            write_result("sim_throughput", row, key=("machine", "task", "batch", "precision", "device"))
+    out = rows[0] if len(rows) == 1 else {"rows": rows, **rows[-1]}
+    if a.json:
+        print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()

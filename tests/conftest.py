@@ -1,0 +1,11 @@
+"""Test configuration: a persistent compilation cache so each program compiles once across runs."""
+import os
+
+import misco_jax  # noqa: F401  (sets x64 and the XLA CPU flags before JAX starts)
+import jax
+
+_CACHE = os.environ.get("MISCO_JAX_TEST_CACHE", os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache"))
+jax.config.update("jax_compilation_cache_dir", _CACHE)
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+
+DATA = os.path.join(os.path.dirname(__file__), "data")
