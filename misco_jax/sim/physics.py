@@ -82,6 +82,16 @@ _SIDE_START = np.array([0, 1, 2, 3], dtype=np.int32)
 _SIDE_END = np.array([1, 2, 3, 0], dtype=np.int32)
 
 
+def _pick(values: jnp.ndarray, index: jnp.ndarray) -> jnp.ndarray:
+    """values[k, index[k, ...]] along a small axis 1, by one-hot selection (vectorises, unlike gathers)."""
+    n = values.shape[1]
+    hot = index[..., None] == jnp.arange(n)  # (K, *idx, n)
+    rest = values.ndim - 2
+    hot = hot.reshape(hot.shape + (1,) * rest)
+    vals = values.reshape((values.shape[0],) + (1,) * (index.ndim - 1) + values.shape[1:])
+    return jnp.sum(jnp.where(hot, vals, jnp.zeros((), values.dtype)), axis=index.ndim)
+
+
 def compact(mask: jnp.ndarray, size: int):
     """Indices of the first `size` True entries of a 1-D mask (padded with 0) and the True count.
 
@@ -166,7 +176,7 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     w = jnp.where(hvalid, weight[pair_idx], 0.0)
     m_p = m_pts[pair_idx]  # (K2, 4)
     r_p = r_pts[pair_idx]  # (K2, 4)
-    pid = jnp.take_along_axis(m_p, corner[:, None], axis=1)[:, 0]
+    pid = _pick(m_p, corner)
     P = all_pos[pid]  # (K2, 2)
     ra = all_pos[r_p]  # (K2, 4, 2): candidate side j runs from corner j to corner j + 1 (clockwise)
     rb = jnp.roll(ra, -1, axis=1)
@@ -180,10 +190,10 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     probe_side = jnp.asarray(_PROBE_SIDES)[corner]  # (K2, 2)
     pa_slot = jnp.asarray(_SIDE_START)[probe_side]
     pb_slot = jnp.asarray(_SIDE_END)[probe_side]
-    flip = ~jnp.take_along_axis(m_surface, probe_side, axis=1) & (probe_side >= 2)
+    flip = ~_pick(m_surface.astype(jnp.int32), probe_side).astype(bool) & (probe_side >= 2)
     pa_slot, pb_slot = jnp.where(flip, pb_slot, pa_slot), jnp.where(flip, pa_slot, pb_slot)
-    a1 = jnp.take_along_axis(m_pos, pa_slot[:, :, None], axis=1)  # (K2, 2, 2)
-    b1 = jnp.take_along_axis(m_pos, pb_slot[:, :, None], axis=1)
+    a1 = _pick(m_pos, pa_slot)  # (K2, 2, 2)
+    b1 = _pick(m_pos, pb_slot)
 
     # segment test of each probe edge e1 against each candidate side e2 (model §4.3)
     d1 = b1 - a1  # (K2, 2, 2)
@@ -201,11 +211,11 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
                      jnp.abs(_cross(d2, P[:, None, :] - ra)) / jnp.where(seg_len < 1e-6, 1.0, seg_len))
     best = jnp.argmin(jnp.where(viable, dist, jnp.inf), axis=1)  # first minimum wins ties
     active = hvalid & jnp.any(viable, axis=1)
-    depth = jnp.take_along_axis(dist, best[:, None], axis=1)[:, 0]
-    ea = jnp.take_along_axis(ra, best[:, None, None], axis=1)[:, 0]
-    eb = jnp.take_along_axis(rb, best[:, None, None], axis=1)[:, 0]
-    a_id = jnp.take_along_axis(r_p, best[:, None], axis=1)[:, 0]
-    b_id = jnp.take_along_axis(r_p, ((best + 1) % 4)[:, None], axis=1)[:, 0]
+    depth = _pick(dist, best)
+    ea = _pick(ra, best)
+    eb = _pick(rb, best)
+    a_id = _pick(r_p, best)
+    b_id = _pick(r_p, (best + 1) % 4)
 
     # penalty, damping and friction (model §4.4), in the C++ order of operations
     nvec = _perp(eb - ea)
