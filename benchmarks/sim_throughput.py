@@ -13,8 +13,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import socket
 import statistics
 import sys
 import time
@@ -55,7 +53,8 @@ def make_runner(env, steps_per_call: int):
     return jax.jit(run, donate_argnums=(1,))
 
 
-def bench_misco(task: str, batch: int, precision: str, bodies, steps: int, seed: int) -> dict:
+def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, seed: int):
+    """Compile the batched rollout; returns (compile seconds, a function timing one measurement)."""
     env = misco_jax.make(task, precision=precision)
     body_list = [bodies[i % len(bodies)] for i in range(batch)]
     params = env.make_batch_params(body_list)
@@ -68,39 +67,45 @@ def bench_misco(task: str, batch: int, precision: str, bodies, steps: int, seed:
     t0 = time.perf_counter()
     compiled = runner.lower(key, states, params).compile()
     compile_s = time.perf_counter() - t0
-    key, states, total = compiled(key, states, params)  # warm-up
-    jax.block_until_ready(total)
-    times = []
-    for _ in range(calls):
+    carry = list(compiled(key, states, params))  # warm-up
+    jax.block_until_ready(carry[2])
+
+    def measure() -> float:
+        """Env steps per second over `calls` calls of `per_call` steps for every env of the batch."""
         t0 = time.perf_counter()
-        key, states, total = compiled(key, states, params)
+        for _ in range(calls):
+            carry[0], carry[1], total = compiled(carry[0], carry[1], params)
         jax.block_until_ready(total)
-        times.append(time.perf_counter() - t0)
-    rate = batch * per_call / statistics.median(times)
-    return {"env_steps_per_s": rate, "compile_s": compile_s, "timed_env_steps": batch * per_call * calls,
-            "call_seconds_median": statistics.median(times)}
+        return batch * per_call * calls / (time.perf_counter() - t0)
+
+    return compile_s, measure, batch * per_call * calls
 
 
-def bench_evogym(task: str, body, steps: int, seed: int) -> float | None:
-    """EvoGym's own env in this process: env steps per second, or None if it does not import."""
+def prepare_evogym(task: str, body, steps: int, seed: int):
+    """EvoGym's own env in this process: a function timing `steps` env steps, or None without EvoGym."""
     try:
+        import warnings
         import gymnasium as gym
         import evogym.envs  # noqa: F401
     except Exception:
         return None
-    env = gym.make(task, body=np.asarray(body))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = gym.make(task, body=np.asarray(body))
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     n = env.action_space.shape[0]
     actions = rng.uniform(0.6, 1.6, size=(steps, n))
-    t0 = time.perf_counter()
-    for t in range(steps):
-        _, _, terminated, truncated, _ = env.step(actions[t])
-        if terminated or truncated:
-            env.reset()
-    rate = steps / (time.perf_counter() - t0)
-    env.close()
-    return rate
+
+    def measure() -> float:
+        t0 = time.perf_counter()
+        for t in range(steps):
+            _, _, terminated, truncated, _ = env.step(actions[t])
+            if terminated or truncated:
+                env.reset()
+        return steps / (time.perf_counter() - t0)
+
+    return measure
 
 
 def main(argv=None) -> dict:
@@ -111,32 +116,43 @@ def main(argv=None) -> dict:
     ap.add_argument("--bodies", default=None, help="JSON list of bodies, or a .json file holding one")
     ap.add_argument("--steps", type=int, default=200, help="env steps timed per env (at least)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="alternating measurements of misco-jax and EvoGym; medians are reported")
     ap.add_argument("--no-evogym", action="store_true", help="skip the EvoGym comparison")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
-    if a.steps <= 0 or any(b <= 0 for b in a.batch):
-        ap.error("--steps and --batch must be positive")
+    if a.steps <= 0 or a.repeats <= 0 or any(b <= 0 for b in a.batch):
+        ap.error("--steps, --repeats and --batch must be positive")
     bodies = [DEFAULT_BODY]
     if a.bodies:
         text = open(a.bodies).read() if os.path.isfile(a.bodies) else a.bodies
         bodies = json.loads(text)
     tasks = list(misco_jax.TASKS) if a.task == "all" else [a.task]
     rows = []
+    fma = os.environ.get("MISCO_JAX_ALLOW_FMA", "0") == "1"
     for task in tasks:
-        evogym_rate = None if a.no_evogym else bench_evogym(task, bodies[0], max(a.steps, 500), a.seed)
+        evogym = None if a.no_evogym else prepare_evogym(task, bodies[0], 500, a.seed)
         for batch in a.batch:
-            r = bench_misco(task, batch, a.precision, bodies, a.steps, a.seed)
+            compile_s, measure, timed = prepare_misco(task, batch, a.precision, bodies, a.steps, a.seed)
+            ours, theirs = [], []
+            for _ in range(a.repeats):  # alternate, so that load on the shared machine hits both alike
+                ours.append(measure())
+                if evogym is not None:
+                    theirs.append(evogym())
             row = {"task": task, "batch": batch, "precision": a.precision, "device": jax.devices()[0].platform,
-                   "machine": machine_name(), **r}
-            if evogym_rate is not None:
-                row["evogym_env_steps_per_s"] = evogym_rate
-                row["ratio"] = r["env_steps_per_s"] / evogym_rate
+                   "machine": machine_name(), "fma": fma, "env_steps_per_s": statistics.median(ours),
+                   "compile_s": compile_s, "timed_env_steps_per_repeat": timed, "repeats": a.repeats,
+                   "env_steps_per_s_all": ours}
+            if theirs:
+                row["evogym_env_steps_per_s"] = statistics.median(theirs)
+                row["evogym_env_steps_per_s_all"] = theirs
+                row["ratio"] = row["env_steps_per_s"] / row["evogym_env_steps_per_s"]
             rows.append(row)
-            print(f"{task:18s} batch {batch:6d} {a.precision}: {r['env_steps_per_s']:10.0f} env steps/s "
-                  f"(compile {r['compile_s']:.1f} s)"
-                  + (f", EvoGym {evogym_rate:.0f}/s, ratio {row['ratio']:.2f}" if evogym_rate else ""),
+            print(f"{task:18s} batch {batch:6d} {a.precision}: {row['env_steps_per_s']:10.0f} env steps/s "
+                  f"(compile {compile_s:.1f} s)"
+                  + (f", EvoGym {row['evogym_env_steps_per_s']:.0f}/s, ratio {row['ratio']:.2f}" if theirs else ""),
                   file=sys.stderr, flush=True)
-            write_result("sim_throughput", row, key=("machine", "task", "batch", "precision", "device"))
+            write_result("sim_throughput", row, key=("machine", "task", "batch", "precision", "device", "fma"))
     out = rows[0] if len(rows) == 1 else {"rows": rows, **rows[-1]}
     if a.json:
         print(json.dumps(out))
