@@ -83,21 +83,25 @@ def _dx(pre: Snapshot, post: Snapshot, i: int = 0):
     return post.robot_com[i] - pre.robot_com[i]
 
 
+def _finish_line(reward, post, flips):
+    """Walker, Carrier and Pusher: +1 and terminated once the robot's COM passes x = 99 voxels."""
+    done = post.robot_com[0] > 99 * 0.1
+    return reward + jnp.where(done, 1.0, 0.0), done, flips
+
+
 def _walker(pre, post, flips):
-    r = _dx(pre, post)
-    done = post.robot_com[0] > 9.9
-    return r + jnp.where(done, 1.0, 0.0), done, flips
+    return _finish_line(_dx(pre, post), post, flips)
 
 
 def _climber(pre, post, flips):
     r = _dx(pre, post, 1)
-    done = post.robot_com[1] > 8.6
+    done = post.robot_com[1] > 86 * 0.1
     return r + jnp.where(done, 1.0, 0.0), done, flips
 
 
 def _downstepper(pre, post, flips):
     r = _dx(pre, post)
-    goal = post.robot_com[0] > 7.4
+    goal = post.robot_com[0] > 74 * 0.1
     flipped = ob.upright_violation(post.robot_ort)
     r = r + jnp.where(goal, 2.0, 0.0) + jnp.where(flipped, -3.0, 0.0)
     return r, goal | flipped, flips
@@ -105,9 +109,8 @@ def _downstepper(pre, post, flips):
 
 def _carrier(pre, post, flips):
     r = 0.5 * (post.pkg_com[0] - pre.pkg_com[0]) + 0.5 * _dx(pre, post)
-    r = r + jnp.where(post.pkg_com[1] < 0.3, 10 * (post.pkg_com[1] - pre.pkg_com[1]), 0.0)
-    done = post.robot_com[0] > 9.9
-    return r + jnp.where(done, 1.0, 0.0), done, flips
+    r = r + jnp.where(post.pkg_com[1] < 3.0 * 0.1, 10 * (post.pkg_com[1] - pre.pkg_com[1]), 0.0)
+    return _finish_line(r, post, flips)
 
 
 def _pusher(pre, post, flips):
@@ -115,21 +118,20 @@ def _pusher(pre, post, flips):
     gap_post = jnp.abs(post.robot_com[0] - post.pkg_com[0])
     r = 0.75 * (post.pkg_com[0] - pre.pkg_com[0]) + 0.5 * _dx(pre, post) + (gap_pre - gap_post)
     r = r + jnp.where(post.pkg_com[1] < 0.0, 10 * (post.pkg_com[1] - pre.pkg_com[1]), 0.0)
-    done = post.robot_com[0] > 9.9
-    return r + jnp.where(done, 1.0, 0.0), done, flips
+    return _finish_line(r, post, flips)
 
 
 def _catcher(pre, post, flips):
     gap_pre = jnp.abs(pre.robot_com[0] - pre.pkg_com[0])
     gap_post = jnp.abs(post.robot_com[0] - post.pkg_com[0])
     r = gap_pre - gap_post
-    r = r + jnp.where(post.pkg_com[1] < 0.5, 10 * (post.pkg_com[1] - pre.pkg_com[1]), 0.0)
+    r = r + jnp.where(post.pkg_com[1] < 5.0 * 0.1, 10 * (post.pkg_com[1] - pre.pkg_com[1]), 0.0)
     return r, jnp.array(False), flips
 
 
 def _platformjumper(pre, post, flips):
     r = _dx(pre, post)
-    fell = post.robot_com[1] < 0.4
+    fell = post.robot_com[1] < 4 * 0.1
     flipped = ob.upright_violation(post.robot_ort)
     r = r + jnp.where(fell, -3.0, 0.0) + jnp.where(flipped, -3.0, 0.0)
     return r, fell | flipped, flips

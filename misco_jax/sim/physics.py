@@ -120,7 +120,8 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     overlap = jnp.all((lo[:, None, :] <= hi[None, :, :]) & (hi[:, None, :] >= lo[None, :, :]), axis=-1)
     surf = body.cell_surface
     overlap = overlap & surf[:, None] & surf[None, :]
-    dd_mask = (overlap & ~jnp.eye(cd, dtype=bool)).reshape(-1)  # ordered pairs (M, Rf), M != Rf
+    iu, ju = np.triu_indices(cd, k=1)
+    dd_mask = overlap.reshape(-1)[jnp.asarray(iu * cd + ju, dtype=jnp.int32)]  # unordered pairs i < j
 
     # moving cell against terrain: a window of world voxels around each moving cell (model §4.9)
     win = capacity.window
@@ -140,22 +141,26 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     window_overflow = jnp.any(surf[:, None] & (span > win - 2))
     ds_mask = ds_overlap.reshape(-1)
 
-    # candidates: [dynamic x dynamic | dynamic M x terrain Rf | terrain M x dynamic Rf], compacted
-    n_dd, n_ds = cd * cd, ds_mask.shape[0]
-    mask = jnp.concatenate([dd_mask, ds_mask, ds_mask])
-    sel, n_pairs = compact(mask, capacity.pairs)
-    pvalid = jnp.arange(capacity.pairs) < n_pairs
+    # overlap is symmetric, so unordered pairs are compacted ([dynamic-dynamic | dynamic-terrain])
+    # and each kept pair is then used in both directions, (M, Rf) and (Rf, M)
+    n_dd = dd_mask.shape[0]
+    n_ds = ds_mask.shape[0]
+    half = capacity.pairs // 2
+    sel, n_unordered = compact(jnp.concatenate([dd_mask, ds_mask]), half)
+    uvalid = jnp.arange(half) < n_unordered
     is_dd = sel < n_dd
-    k_ds = jnp.where(sel >= n_dd + n_ds, sel - n_dd - n_ds, sel - n_dd)
-    k_ds = jnp.clip(k_ds, 0, n_ds - 1)
-    dyn_cell = k_ds // (win * win)
-    st_cell = sid.reshape(-1)[k_ds] + cd
-    terrain_is_m = sel >= n_dd + n_ds
-    m_cell = jnp.where(is_dd, sel // cd, jnp.where(terrain_is_m, st_cell, dyn_cell))
-    r_cell = jnp.where(is_dd, sel % cd, jnp.where(terrain_is_m, dyn_cell, st_cell))
+    k_dd = jnp.clip(sel, 0, n_dd - 1)
+    k_ds = jnp.clip(sel - n_dd, 0, n_ds - 1)
+    first = jnp.where(is_dd, jnp.asarray(iu, dtype=jnp.int32)[k_dd], k_ds // (win * win))
+    second = jnp.where(is_dd, jnp.asarray(ju, dtype=jnp.int32)[k_dd], sid.reshape(-1)[k_ds] + cd)
     cr = capacity.cells
-    same_object = is_dd & ((m_cell < cr) == (r_cell < cr))
-    weight = jnp.where(pvalid, jnp.where(same_object, 2.0, 1.0), 0.0).astype(dtype)
+    same_object = is_dd & ((first < cr) == (second < cr))
+    w_half = jnp.where(uvalid, jnp.where(same_object, 2.0, 1.0), 0.0).astype(dtype)
+    m_cell = jnp.concatenate([first, second])
+    r_cell = jnp.concatenate([second, first])
+    weight = jnp.concatenate([w_half, w_half])
+    pvalid = jnp.concatenate([uvalid, uvalid])
+    n_pairs = 2 * n_unordered
 
     # stage 2: each corner P of M tested against cell Rf (shared corners skipped, closed inside test)
     m_pts = all_cells[m_cell]  # (K1, 4)
