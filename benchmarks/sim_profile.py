@@ -1,0 +1,69 @@
+"""Where the simulator's time goes: env steps/s with parts of the substep switched off (ablation).
+
+    python benchmarks/sim_profile.py --task Walker-v0 --batch 100
+
+Each variant replaces one piece of `misco_jax.sim.physics` by a no-op, recompiles and times the
+same batched rollout as sim_throughput.py. The variants are not physics; they only show what each
+piece costs. Results are merged into benchmarks/results/sim_profile.json.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import misco_jax  # noqa: E402,F401
+import jax.numpy as jnp  # noqa: E402
+
+from benchmarks.common import machine_name, write_result  # noqa: E402
+from benchmarks.sim_throughput import DEFAULT_BODY, prepare_misco  # noqa: E402
+from misco_jax.sim import physics  # noqa: E402
+
+
+def _no_contact(pos, fd_vel, body, terrain, layout, capacity):
+    cd = body.cell_points.shape[0]
+    return jnp.zeros_like(pos), jnp.zeros((cd, cd), bool), jnp.array(False)
+
+
+VARIANTS = {
+    "full": {},
+    "no object contact": {"contact_forces": _no_contact},
+    "no length clamps": {"_global_clamp": lambda p, b: p, "_rigid_clamp": lambda p, b: p},
+}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--task", default="Walker-v0")
+    ap.add_argument("--batch", type=int, default=100)
+    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    rows = {}
+    for name, patch in VARIANTS.items():
+        saved = {k: getattr(physics, k) for k in patch}
+        for k, v in patch.items():
+            setattr(physics, k, v)
+        try:
+            _, measure, _ = prepare_misco(a.task, a.batch, "float64", [DEFAULT_BODY], a.steps, 0)
+            rows[name] = statistics.median(measure() for _ in range(a.repeats))
+        finally:
+            for k, v in saved.items():
+                setattr(physics, k, v)
+        print(f"{name:20s} {rows[name]:8.0f} env steps/s", file=sys.stderr, flush=True)
+    full = rows["full"]
+    share = {f"share_{k.replace(' ', '_')}": 1 - full / v for k, v in rows.items() if k != "full"}
+    row = {"task": a.task, "batch": a.batch, "machine": machine_name(), "env_steps_per_s": rows, **share}
+    write_result("sim_profile", row, key=("machine", "task", "batch"))
+    if a.json:
+        print(json.dumps(row))
+    return row
+
+
+if __name__ == "__main__":
+    main()
