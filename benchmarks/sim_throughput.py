@@ -119,6 +119,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeats", type=int, default=3,
                     help="alternating measurements of misco-jax and EvoGym; medians are reported")
     ap.add_argument("--no-evogym", action="store_true", help="skip the EvoGym comparison")
+    ap.add_argument("--no-record", action="store_true", help="do not write benchmarks/results/")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     if a.steps <= 0 or a.repeats <= 0 or any(b <= 0 for b in a.batch):
@@ -152,7 +153,8 @@ def main(argv=None) -> dict:
                   f"(compile {compile_s:.1f} s)"
                   + (f", EvoGym {row['evogym_env_steps_per_s']:.0f}/s, ratio {row['ratio']:.2f}" if theirs else ""),
                   file=sys.stderr, flush=True)
-            write_result("sim_throughput", row, key=("machine", "task", "batch", "precision", "device", "fma"))
+            if not a.no_record:
+                write_result("sim_throughput", row, key=("machine", "task", "batch", "precision", "device", "fma"))
     out = rows[0] if len(rows) == 1 else {"rows": rows, **rows[-1]}
     if a.json:
         print(json.dumps(out))
