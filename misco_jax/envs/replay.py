@@ -18,8 +18,6 @@ _PROGRAMS: dict = {}  # (task, capacity, precision) -> jitted chunk runner, so r
 def _chunk_runner(env: Env):
     key = (env.task_name, env.capacity, env.precision)
     if key not in _PROGRAMS:
-        pr = env.robot_points
-
         def run(state, actions, params):
             def one(st, a):
                 obs, st, reward, terminated, info = env.step_no_reset(st, a, params)
@@ -54,41 +52,37 @@ def replay(task, body, actions, *, start=None, package_offset=None, precision="f
         else:
             layout = int(env.draw_layout(jax.random.PRNGKey(0)))
         obs0, state = env.reset_to_layout(layout, params)
+        init_pos = np.asarray(state.sim.pos)
         T = acts.shape[0]
         padded = np.ones((T + (-T) % CHUNK, env.action_size))
         padded[:T, :n_act] = acts
         runner = _chunk_runner(env)
-        outs = []
-        done_at = None
-        for c0 in range(0, max(T, 1) if T else 0, CHUNK):
+        outs, steps = [], T
+        for c0 in range(0, T, CHUNK):
             state, out = runner(state, jnp.asarray(padded[c0:c0 + CHUNK], env.dtype), params)
-            out = jax.tree.map(np.asarray, out)
-            outs.append(out)
-            term = np.nonzero(out["terminated"][: max(0, T - c0)])[0]
-            if len(term):
-                done_at = c0 + int(term[0]) + 1
+            outs.append(jax.tree.map(np.asarray, out))
+            term = np.nonzero(outs[-1]["terminated"][: T - c0])[0]
+            if len(term):  # EvoGym's episode ends at the first terminated step
+                steps = c0 + int(term[0]) + 1
                 break
-        steps = done_at if done_at is not None else T
-        cat = {k: np.concatenate([o[k] for o in outs])[:steps] if outs else None for k in
-               ("pos", "vel", "obs", "reward", "terminated", "overflow")}
+
+        def series(name, first):
+            rest = [o[name] for o in outs]
+            return np.concatenate(([first[None]] if first is not None else []) + rest)[: steps + (first is not None)]
+
         n = int(params.body.n_robot_points)
-        pr = env.robot_points
-        pos0 = np.asarray(state.sim.pos if False else params.body.robot_init)
-        first_pos = np.concatenate([np.asarray(env._initial_state(layout, params).sim.pos)[None]]
-                                   + ([cat["pos"]] if steps else []))
-        first_vel = np.concatenate([np.zeros_like(first_pos[:1])] + ([cat["vel"]] if steps else []))
-        mask = np.asarray(env.obs_mask(params))
-        obs = np.concatenate([np.asarray(obs0)[None]] + ([cat["obs"]] if steps else []))[:, mask]
+        pos = series("pos", init_pos)
+        vel = series("vel", np.zeros_like(init_pos))
         result = {
-            "robot_pos": np.transpose(first_pos[:, :n], (0, 2, 1)),
-            "robot_vel": np.transpose(first_vel[:, :n], (0, 2, 1)),
-            "obs": obs,
-            "reward": cat["reward"] if steps else np.zeros(0),
-            "terminated": cat["terminated"] if steps else np.zeros(0, bool),
+            "robot_pos": np.transpose(pos[:, :n], (0, 2, 1)),
+            "robot_vel": np.transpose(vel[:, :n], (0, 2, 1)),
+            "obs": series("obs", np.asarray(obs0))[:, np.asarray(env.obs_mask(params))],
+            "reward": series("reward", None) if outs else np.zeros(0),
+            "terminated": series("terminated", None) if outs else np.zeros(0, bool),
         }
         if env.task.has_package:
-            result["package_pos"] = np.transpose(first_pos[:, pr:], (0, 2, 1))
-        if steps and cat["overflow"].any():
+            result["package_pos"] = np.transpose(pos[:, env.robot_points:], (0, 2, 1))
+        if outs and series("overflow", None).any():
             raise RuntimeError("a contact buffer overflowed during the replay; results would not be exact. "
                                "Replay again with a larger Capacity(pairs=..., contacts=...)")
         return result

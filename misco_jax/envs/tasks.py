@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 from typing import Callable
 
@@ -49,6 +50,7 @@ class TaskSpec:
 
 
 def _file_world(file: str, start: tuple[int, int]) -> Callable[[], WorldSpec]:
+    @functools.cache
     def build() -> WorldSpec:
         _, objs = load_world(file)
         return WorldSpec(robot_start=start, layouts=(tuple(sort_objects(objs)),))
@@ -59,6 +61,7 @@ CATCHER_X = tuple(range(-6, 5))
 CATCHER_Y = tuple(range(0, 6))
 
 
+@functools.cache
 def _catcher_world() -> WorldSpec:
     _, ground = load_world("Walker-v0")
     pkg, peg = load_object("package"), load_object("peg")

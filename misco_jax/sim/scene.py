@@ -257,16 +257,3 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
         n_actuators=np.int32(len(robot.actuator_cells)), grid=padded_grid,
         grid_shape=np.array(grid.shape, dtype=np.int32),
     )
-
-
-def compile_body(body, spec: WorldSpec, capacity: Capacity = Capacity(), start=None) -> SimBody:
-    """A validated body as device data; every body of the same capacity has the same shapes."""
-    return SimBody(**{k: jnp.asarray(v) for k, v in compile_body_arrays(body, spec, capacity, start).items()})
-
-
-def stack_bodies(bodies, spec: WorldSpec, capacity: Capacity = Capacity()) -> SimBody:
-    """Compile many bodies and stack them along a leading batch axis (for vmap)."""
-    arrays = [compile_body_arrays(b, spec, capacity) for b in bodies]
-    if not arrays:
-        raise ValueError("stack_bodies needs at least one body")
-    return SimBody(**{k: jnp.asarray(np.stack([a[k] for a in arrays])) for k in arrays[0]})
