@@ -4,7 +4,6 @@ import pytest
 
 import misco_jax
 from misco_jax.sim.body import compile_object, is_connected, max_points, rigid_waves, sample_robot
-from misco_jax.sim.scene import build_terrain
 from misco_jax.sim.world import load_object
 
 FULL = np.full((5, 5), 3)

@@ -105,7 +105,8 @@ def compact(mask: jnp.ndarray, size: int):
 
 def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
                    capacity: Capacity):
-    """Object-contact forces on the moving points, the robot's cell boxes and an overflow flag."""
+    """Object-contact forces on the moving points, the moving cells' box-overlap matrix (for the
+    instability check) and a flag raised when a contact buffer overflowed."""
     dtype = pos.dtype
     pm = pos.shape[0]
     cd = body.cell_points.shape[0]
