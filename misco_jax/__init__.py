@@ -36,7 +36,8 @@ jax.config.update("jax_enable_x64", True)
 from misco_jax.envs.env import Env, EnvParams, EnvState, make  # noqa: E402
 from misco_jax.envs.replay import replay  # noqa: E402
 from misco_jax.envs.tasks import TASKS  # noqa: E402
+from misco_jax.rl.controller import load_controller  # noqa: E402
 from misco_jax.sim.scene import Capacity  # noqa: E402
 
-__all__ = ["Env", "EnvParams", "EnvState", "make", "replay", "TASKS", "Capacity"]
+__all__ = ["Env", "EnvParams", "EnvState", "make", "replay", "TASKS", "Capacity", "load_controller"]
 __version__ = "0.1.0"

@@ -1,0 +1,1 @@
+"""Reinforcement learning: population PPO, its networks and normalisers, and controller export."""
