@@ -228,6 +228,27 @@ def evaluate(controller: Controller, env: Env, env_params: EnvParams, key, hyper
     return jax.lax.while_loop(running, one, init)[3]
 
 
+def rollout_positions(controller: Controller, env: Env, env_params: EnvParams, key, hyper: PPOHyperparams):
+    """A deterministic episode for pictures: mobile point positions (max_steps + 1, P, 2), the number of
+    steps taken and the return. Steps after the episode ended repeat its last positions."""
+    obs_mask, act_mask = env.obs_mask(env_params), env.action_mask(env_params)
+    obs, state = env.reset(key, env_params)
+
+    def one(c, _):
+        state, obs, total, done = c
+        mean = nets.action_mean(controller.params, _normalised_obs(controller.obs_rms, obs, obs_mask, hyper))
+        obs2, state2, reward, terminated, _ = env.step_no_reset(state, _env_action(mean, act_mask, env.dtype),
+                                                                env_params)
+        state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state, state2)
+        obs = jnp.where(done, obs, obs2)
+        total = total + jnp.where(done, 0.0, reward)
+        return (state, obs, total, done | terminated), (state.sim.pos, ~done)
+
+    init = (state, obs, jnp.zeros((), env.dtype), jnp.array(False))
+    (_, _, total, _), (pos, live) = jax.lax.scan(one, init, None, length=env.max_steps)
+    return jnp.concatenate([state.sim.pos[None], pos]), jnp.sum(live), total
+
+
 def _evaluate_and_track(ls: LearnerState, env: Env, env_params: EnvParams, hyper, eval_key, mode):
     current = Controller(ls.params, ls.obs_rms)
     score = evaluate(current, env, env_params, eval_key, hyper)
@@ -296,31 +317,44 @@ class PopulationTrainer:
         self.block = jax.jit(block, donate_argnums=0)
         self.finish = jax.jit(fin)
 
+    @staticmethod
+    def _signature(keys, env_params, hyper):
+        return jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x)), (keys, env_params, hyper))
+
     def compile(self, keys, env_params, hyper) -> float:
-        """Compile all three programs ahead of time; returns the seconds it took."""
+        """Compile the three programs ahead of time for these shapes (run() then uses them); returns seconds."""
         t0 = time.perf_counter()
         ls_shape = jax.eval_shape(self.init, keys, env_params, hyper)
-        self.init.lower(keys, env_params, hyper).compile()
-        self.block.lower(ls_shape, env_params, hyper, keys, jnp.int32(0), jnp.int32(0)).compile()
-        self.finish.lower(ls_shape, env_params, hyper, keys).compile()
+        i32 = jnp.int32(0)
+        self._compiled = (self._signature(keys, env_params, hyper),
+                          self.init.lower(keys, env_params, hyper).compile(),
+                          self.block.lower(ls_shape, env_params, hyper, keys, i32, i32).compile(),
+                          self.finish.lower(ls_shape, env_params, hyper, keys).compile())
         return time.perf_counter() - t0
+
+    def _programs(self, keys, env_params, hyper):
+        compiled = getattr(self, "_compiled", None)
+        if compiled is not None and compiled[0] == self._signature(keys, env_params, hyper):
+            return compiled[1:]
+        return self.init, self.block, self.finish
 
     def run(self, keys, env_params: EnvParams, hyper: PPOHyperparams, progress=None) -> TrainResult:
         config = self.config
+        init, block, finish = self._programs(keys, env_params, hyper)
         eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)  # fixed per member: EvoGym's eval env seed
-        ls = self.init(keys, env_params, hyper)
+        ls = init(keys, env_params, hyper)
         curves, eval_updates, eval_scores = [], [], []
         blocks = config.blocks()
         for i, (first, n, at_eval_point) in enumerate(blocks):
             mode = FORCED_EVAL if i == len(blocks) - 1 else (PERIODIC_EVAL if at_eval_point else NO_EVAL)
-            ls, metrics, score = self.block(ls, env_params, hyper, eval_keys, jnp.int32(n), jnp.int32(mode))
+            ls, metrics, score = block(ls, env_params, hyper, eval_keys, jnp.int32(n), jnp.int32(mode))
             curves.append(jax.tree.map(lambda m: np.asarray(m)[:, :n], metrics))
             if mode != NO_EVAL:
                 eval_updates.append(first + n - 1)
                 eval_scores.append(np.asarray(score))
             if progress is not None:
                 progress(n, ls)
-        controllers, fitness, final_return = self.finish(ls, env_params, hyper, eval_keys)
+        controllers, fitness, final_return = finish(ls, env_params, hyper, eval_keys)
         metrics = {k: np.concatenate([c[k] for c in curves], axis=1) for k in METRICS}
         metrics.update(final_return=np.asarray(final_return), eval_updates=np.asarray(eval_updates),
                        eval_return=np.stack(eval_scores, axis=1), episodes=np.asarray(ls.episodes_done),
@@ -370,10 +404,16 @@ def train(key, env: Env, bodies, config: PPOConfig = PPOConfig(), *, hyper: PPOH
     approx_kl, clip_fraction, learning_rate), eval_updates (n,), eval_return (B, n) (NaN where fewer
     than two training episodes had ended), final_return (B,) (one deterministic episode of the saved
     controller), episodes (B,), contact_overflow (B,) and env_steps."""
+    trainer, args = prepare(key, env, bodies, config, hyper)
+    result = trainer.run(*args, progress=progress)
+    return result.controllers, result.fitness, result.metrics
+
+
+def prepare(key, env: Env, bodies, config: PPOConfig = PPOConfig(), hyper: PPOHyperparams | None = None):
+    """Validate train()'s inputs: (trainer, (keys, env_params, hyper)) ready for trainer.run / .compile."""
     env_params = _population_params(env, bodies)
     population = int(env_params.body.point_mask.shape[0])
     keys = _member_keys(key, population)
     hyper = (config.hyper if hyper is None else hyper).validate().as_arrays(population)
     static = dataclasses.replace(config, hyper=PPOHyperparams())
-    result = trainer_for(env, static).run(keys, env_params, hyper, progress)
-    return result.controllers, result.fitness, result.metrics
+    return trainer_for(env, static), (keys, env_params, hyper)

@@ -1,0 +1,281 @@
+"""The main job: a MISCO run with checkpoints, logs, pictures and plots. `python -m experiments.run --help`."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+
+import misco_jax  # noqa: F401  (x64 and XLA flags before JAX starts)
+import jax
+import numpy as np
+
+from misco_jax.algorithms.misco import ALGOS, GROUPS, MiscoConfig, MiscoState, init, step
+from misco_jax.envs.tasks import TASKS
+from misco_jax.io import atomic_write_bytes, atomic_write_json
+from misco_jax.rl.config import PPOConfig
+from misco_jax.rl.controller import LoadedController, load_controller, save_controller
+
+PRESETS = {
+    "paper": dict(pop_size=25, generations=40, ppo=PPOConfig()),
+    "smoke": dict(pop_size=8, generations=2, ppo=PPOConfig(num_updates=20)),
+    "tiny": dict(pop_size=3, generations=2, vae_updates_low=2, vae_updates_high=4, max_draws=30,
+                 ppo=PPOConfig(num_envs=2, num_steps=16, num_minibatches=2, update_epochs=1, num_updates=2,
+                               eval_interval=1000)),
+}
+FORMAT = 1  # run-directory layout version, checked on --resume
+
+
+def parse_tasks(text: str) -> tuple[str, ...]:
+    if text in GROUPS:
+        return GROUPS[text]
+    tasks = tuple(t.strip() for t in text.split(",") if t.strip())
+    bad = [t for t in tasks if t not in TASKS]
+    if bad or not tasks:
+        raise ValueError(f"unknown task(s) {bad or text!r}; use a group ({', '.join(GROUPS)}) or tasks from: "
+                         + ", ".join(sorted(TASKS)))
+    return tasks
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__)
+    p.add_argument("--algo", default="misco-a", choices=sorted(ALGOS), metavar="ALGO",
+                   help="one of: " + ", ".join(sorted(ALGOS)))
+    p.add_argument("--tasks", default="g1", help=f"a group ({', '.join(GROUPS)}) or comma-separated task names")
+    p.add_argument("--preset", default="smoke", choices=sorted(PRESETS),
+                   help="paper: the full budget; smoke (default): g1, 8 bodies/task, 2 generations, 20 PPO "
+                        "updates; tiny: seconds, for tests")
+    p.add_argument("--generations", type=int, default=None, help="override the preset's generations")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--selection", choices=["code", "paper"], default="code",
+                   help="A-B balancing as coded (default) or the paper's fixed alpha = 0.7 with softmax(f)")
+    p.add_argument("--nca-update", choices=["residual", "concat"], default="residual")
+    p.add_argument("--attention-mask", choices=["code", "local"], default="code")
+    p.add_argument("--out", default=None, help="run directory (default runs/<algo>-<tasks>-seed<seed>)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def make_config(args) -> MiscoConfig:
+    preset = dict(PRESETS[args.preset])
+    if args.generations is not None:
+        preset["generations"] = args.generations
+    return MiscoConfig(tasks=parse_tasks(args.tasks), algo=args.algo, selection=args.selection,
+                       nca_update=args.nca_update, attention_mask=args.attention_mask, **preset)
+
+
+def config_record(config: MiscoConfig, args) -> dict:
+    rec = json.loads(json.dumps(dataclasses.asdict(config), default=lambda o: o.tolist() if hasattr(o, "tolist")
+                                else str(o)))
+    return {"format": FORMAT, "preset": args.preset, "seed": args.seed, "config": rec}
+
+
+# ------------------------------------------------------------------------------------------- run directory
+class RunDir:
+    def __init__(self, path: str):
+        self.path = path
+        self.ckpt = os.path.join(path, "checkpoints")
+
+    def file(self, *parts) -> str:
+        return os.path.join(self.path, *parts)
+
+    def manager(self):
+        import orbax.checkpoint as ocp
+        return ocp.CheckpointManager(os.path.abspath(self.ckpt), options=ocp.CheckpointManagerOptions(max_to_keep=2))
+
+    def save_state(self, state: MiscoState) -> None:
+        import orbax.checkpoint as ocp
+        mgr = self.manager()
+        mgr.save(int(state.generation), args=ocp.args.StandardSave(state), force=True)
+        mgr.wait_until_finished()
+        mgr.close()
+
+    def load_state(self, template: MiscoState) -> MiscoState:
+        import orbax.checkpoint as ocp
+        mgr = self.manager()
+        step_ = mgr.latest_step()
+        if step_ is None:
+            raise RuntimeError(f"{self.ckpt}: no checkpoint to resume from")
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+        try:
+            state = mgr.restore(step_, args=ocp.args.StandardRestore(abstract))
+        except Exception as e:  # orbax raises many types for truncated or foreign files
+            raise RuntimeError(f"{self.ckpt}/{step_}: checkpoint is corrupt or from an incompatible run "
+                               f"({type(e).__name__}: {str(e)[:300]}); nothing was changed") from None
+        finally:
+            mgr.close()
+        if int(state.generation) != step_:
+            raise RuntimeError(f"{self.ckpt}/{step_}: checkpoint holds generation {int(state.generation)}")
+        return state
+
+    def read_evaluations(self, before_generation: int) -> list[dict]:
+        rows = []
+        path = self.file("evaluations.jsonl")
+        if os.path.exists(path):
+            with open(path) as fh:
+                for line in fh:
+                    try:
+                        row = json.loads(line)
+                    except ValueError:
+                        continue  # a line cut by a kill; its generation is redone
+                    if row.get("generation", 1 << 30) < before_generation:
+                        rows.append(row)
+        return rows
+
+    def write_evaluations(self, rows: list[dict]) -> None:
+        atomic_write_bytes(self.file("evaluations.jsonl"), "".join(json.dumps(r) + "\n" for r in rows).encode())
+
+
+def write_pool(run: RunDir, state: MiscoState, tasks) -> None:
+    import io
+    pool = state.pool
+    buf = io.BytesIO()
+    np.savez(buf, tasks=np.asarray(tasks), bodies=np.asarray(pool.bodies), fitness=np.asarray(pool.fitness),
+             generation=np.asarray(pool.generation), count=np.asarray(pool.count))
+    atomic_write_bytes(run.file("pool.npz"), buf.getvalue())
+
+
+# ------------------------------------------------------------------------------------------- artefacts
+def rollout_frames(task: str, controller: LoadedController, every: int = 4):
+    """A deterministic episode of the controller in misco-jax: positions every `every` steps."""
+    env = misco_jax.make(task)
+    params = env.make_params(controller.body)
+    mask = np.asarray(env.obs_mask(params))
+    obs, state = env.reset(jax.random.PRNGKey(2), params)
+    step_fn = jax.jit(env.step_no_reset)
+    frames = [np.asarray(state.sim.pos)]
+    total = 0.0
+    for t in range(env.max_steps):
+        action = env.pad_action(controller(np.asarray(obs)[mask]), params)
+        obs, state, reward, terminated, _ = step_fn(state, action, params)
+        total += float(reward)
+        if t % every == every - 1 or bool(terminated):
+            frames.append(np.asarray(state.sim.pos))
+        if bool(terminated):
+            break
+    cells = np.asarray(params.body.cell_points)  # robot cells first, movable objects after the capacity
+    robot_cells = cells[:int(np.count_nonzero(controller.body))]
+    t_polys = np.asarray(env.terrain.points[0])[np.asarray(env.terrain.cell_points)]
+    return np.stack(frames), robot_cells, cells[env.capacity.cells:], t_polys, total
+
+
+def write_artefacts(run: RunDir, config: MiscoConfig, rows: list[dict]) -> list[dict]:
+    from misco_jax import metrics, viz
+    summary = []
+    curves_best, curves_cfta, kdes = {}, {}, {}
+    for task in config.tasks:
+        task_rows = [r for r in rows if r["task"] == task]
+        if not task_rows:
+            continue
+        fitness = np.asarray([r["fitness"] for r in task_rows])
+        best_i = int(np.argmax(fitness))
+        best_body = np.asarray(task_rows[best_i]["body"])
+        viz.save_body_png(best_body, run.file("best", f"{task}.png"), title=f"{task}: {fitness[best_i]:.3f}")
+        ctrl_path = run.file("best", f"{task}.npz")
+        if os.path.exists(ctrl_path):
+            ctrl = load_controller(ctrl_path)
+            frames, robot_cells, other_cells, t_polys, _ = rollout_frames(task, ctrl)
+            viz.save_rollout_gif(frames, ctrl.body, robot_cells, other_cells, t_polys, run.file("best", f"{task}.gif"),
+                                 title=task)
+        n = np.arange(1, len(fitness) + 1)
+        curves_best[task] = (n, metrics.best_so_far(fitness))
+        curves_cfta[task] = (n, metrics.cfta(fitness))
+        kdes[task] = metrics.fitness_kde(fitness)
+        summary.append({"task": task, "evaluations": len(fitness), "best": float(fitness[best_i]),
+                        "mean": float(np.mean(fitness)), "best_body": best_body.tolist()})
+    viz.plot_curves(curves_best, run.file("plots", "best_fitness.png"), "best fitness", title=config.algo)
+    viz.plot_curves(curves_cfta, run.file("plots", "cfta.png"), "CFTA (mean fitness so far)", title=config.algo)
+    viz.plot_curves(kdes, run.file("plots", "kde.png"), "density", xlabel="fitness", title=config.algo)
+    return summary
+
+
+def print_summary(summary: list[dict], seconds: float) -> None:
+    print("\n| task | evaluations | best fitness | mean fitness (CFTA) | best body |", file=sys.stderr)
+    print("| --- | --- | --- | --- | --- |", file=sys.stderr)
+    for s in summary:
+        body = "/".join("".join(str(v) for v in row) for row in s["best_body"])
+        print(f"| {s['task']} | {s['evaluations']} | {s['best']:.4f} | {s['mean']:.4f} | {body} |", file=sys.stderr)
+    print(f"({seconds:.0f} s)", file=sys.stderr)
+
+
+# ------------------------------------------------------------------------------------------- main
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = make_config(args)
+    except ValueError as e:
+        parser.error(str(e))
+    tasks_name = args.tasks if args.tasks in GROUPS else "-".join(t.split("-")[0].lower() for t in config.tasks)
+    out = args.out or os.path.join("runs", f"{args.algo}-{tasks_name}-seed{args.seed}")
+    run = RunDir(out)
+    record = config_record(config, args)
+    cache = os.environ.get("MISCO_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "misco_jax", "jax"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+    template = init(jax.random.PRNGKey(args.seed), config)
+    if args.resume:
+        if not os.path.exists(run.file("config.json")):
+            parser.error(f"--resume: {out} holds no run (no config.json)")
+        with open(run.file("config.json")) as fh:
+            saved = json.load(fh)
+        if saved != record:
+            diff = sorted(k for k in set(saved.get("config", {})) | set(record["config"])
+                          if saved.get("config", {}).get(k) != record["config"].get(k))
+            extra = [k for k in ("format", "preset", "seed") if saved.get(k) != record.get(k)]
+            parser.error(f"--resume: {out} was started with different settings ({', '.join(extra + diff)}); "
+                         "pass the same flags, or choose another --out")
+        try:
+            state = run.load_state(template) if os.path.isdir(run.ckpt) and os.listdir(run.ckpt) else template
+        except RuntimeError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    else:
+        if os.path.exists(run.file("config.json")):
+            parser.error(f"{out} already holds a run; use --resume to continue it or choose another --out")
+        os.makedirs(out, exist_ok=True)
+        atomic_write_json(run.file("config.json"), record)
+        state = template
+    rows = run.read_evaluations(int(state.generation))
+    run.write_evaluations(rows)
+
+    from tqdm import tqdm
+    t_start = time.perf_counter()
+    gen_bar = tqdm(total=config.generations, initial=int(state.generation), desc=f"{args.algo} generations",
+                   unit="gen", file=sys.stderr, disable=args.no_progress)
+    while int(state.generation) < config.generations:
+        gen = int(state.generation)
+        train_bar = tqdm(total=config.ppo.num_updates * len(config.tasks), desc=f"gen {gen} PPO", unit="update",
+                         file=sys.stderr, leave=False, disable=args.no_progress)
+        state, report = step(state, config, progress=lambda n, _: train_bar.update(n))
+        train_bar.close()
+        for task, rep in report["tasks"].items():
+            previous = [r["fitness"] for r in rows if r["task"] == task]
+            for body, fit in zip(rep["bodies"], rep["fitness"]):
+                rows.append({"task": task, "generation": gen, "body": np.asarray(body).tolist(),
+                             "fitness": float(fit), "seconds": rep["seconds"] / len(rep["bodies"])})
+            if not previous or float(np.max(rep["fitness"])) > max(previous):
+                save_controller(run.file("best", f"{task}.npz"), rep["best_controller"])
+            if rep["contact_overflow"]:
+                print(f"warning: {task} generation {gen}: {rep['contact_overflow']} bodies overflowed a contact "
+                      "buffer during training", file=sys.stderr)
+        run.write_evaluations(rows)
+        write_pool(run, state, config.tasks)
+        run.save_state(state)
+        gen_bar.update(1)
+        best = {t: max(r["fitness"] for r in rows if r["task"] == t) for t in config.tasks}
+        gen_bar.write(f"generation {gen}: best " + ", ".join(f"{t} {v:.3f}" for t, v in best.items())
+                      + f"; VAE {report['vae_updates']} updates, loss {report['vae_loss']:.1f}")
+    gen_bar.close()
+    summary = write_artefacts(run, config, rows)
+    print_summary(summary, time.perf_counter() - t_start)
+    print(f"run directory: {out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
