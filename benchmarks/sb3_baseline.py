@@ -92,3 +92,32 @@ def _evaluate(task, body, model, train_venv) -> float:
         done = terminated or truncated
     env.close()
     return total
+
+
+def main(argv=None) -> dict:
+    import argparse
+    import json
+    import os
+    import sys
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from benchmarks.common import machine_name, write_result
+
+    p = argparse.ArgumentParser(description="EvoGym + SB3 PPO for one body (development only)")
+    p.add_argument("--task", default="Walker-v0")
+    p.add_argument("--body", required=True, help="JSON list of rows")
+    p.add_argument("--updates", type=int, default=150)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--eval-interval", type=int, default=50)
+    args = p.parse_args(argv)
+    body = json.loads(args.body)
+    out = train_sb3(args.task, body, args.updates, seed=args.seed, eval_interval=args.eval_interval)
+    row = {"machine": machine_name(), "trainer": "evogym+sb3", "task": args.task, "body": body,
+           "seed": args.seed, "updates": args.updates, "max_eval": max(r for _, r in out["eval_returns"]),
+           "eval_returns": out["eval_returns"], "env_steps_per_s": out["env_steps_per_s"]}
+    write_result("ppo_learning", row, ("trainer", "task", "body", "seed", "updates"))
+    print(json.dumps(row))
+    return row
+
+
+if __name__ == "__main__":
+    main()

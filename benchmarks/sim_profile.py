@@ -33,6 +33,7 @@ VARIANTS = {
     "full": {},
     "no object contact": {"contact_forces": _no_contact},
     "no length clamps": {"_global_clamp": lambda p, b: p, "_rigid_clamp": lambda p, b: p},
+    "no rigid clamp": {"_rigid_clamp": lambda p, b: p},
 }
 
 
@@ -42,15 +43,24 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=100)
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--sampled", type=int, default=0,
+                    help="use N bodies from EvoGym's sampler (seed 0), cycled over the batch, instead of the "
+                         "default Walker body")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
+    bodies = [DEFAULT_BODY]
+    if a.sampled:
+        import numpy as np
+        from misco_jax.sim.body import sample_robot
+        rng = np.random.default_rng(0)
+        bodies = [sample_robot(rng).tolist() for _ in range(a.sampled)]
     rows = {}
     for name, patch in VARIANTS.items():
         saved = {k: getattr(physics, k) for k in patch}
         for k, v in patch.items():
             setattr(physics, k, v)
         try:
-            _, measure, _ = prepare_misco(a.task, a.batch, "float64", [DEFAULT_BODY], a.steps, 0)
+            _, measure, _ = prepare_misco(a.task, a.batch, "float64", bodies, a.steps, 0)
             rows[name] = statistics.median(measure() for _ in range(a.repeats))
         finally:
             for k, v in saved.items():
@@ -58,8 +68,9 @@ def main(argv=None):
         print(f"{name:20s} {rows[name]:8.0f} env steps/s", file=sys.stderr, flush=True)
     full = rows["full"]
     share = {f"share_{k.replace(' ', '_')}": 1 - full / v for k, v in rows.items() if k != "full"}
-    row = {"task": a.task, "batch": a.batch, "machine": machine_name(), "env_steps_per_s": rows, **share}
-    write_result("sim_profile", row, key=("machine", "task", "batch"))
+    row = {"task": a.task, "batch": a.batch, "bodies": f"sampled {a.sampled}" if a.sampled else "default",
+           "machine": machine_name(), "env_steps_per_s": rows, **share}
+    write_result("sim_profile", row, key=("machine", "task", "batch", "bodies"))
     if a.json:
         print(json.dumps(row))
     return row

@@ -217,7 +217,6 @@ def main(argv=None) -> int:
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
-    template = init(jax.random.PRNGKey(args.seed), config)
     if args.resume:
         if not os.path.exists(run.file("config.json")):
             parser.error(f"--resume: {out} holds no run (no config.json)")
@@ -229,6 +228,7 @@ def main(argv=None) -> int:
             extra = [k for k in ("format", "preset", "seed") if saved.get(k) != record.get(k)]
             parser.error(f"--resume: {out} was started with different settings ({', '.join(extra + diff)}); "
                          "pass the same flags, or choose another --out")
+        template = init(jax.random.PRNGKey(args.seed), config)
         try:
             state = run.load_state(template) if os.path.isdir(run.ckpt) and os.listdir(run.ckpt) else template
         except RuntimeError as e:
@@ -239,7 +239,7 @@ def main(argv=None) -> int:
             parser.error(f"{out} already holds a run; use --resume to continue it or choose another --out")
         os.makedirs(out, exist_ok=True)
         atomic_write_json(run.file("config.json"), record)
-        state = template
+        state = init(jax.random.PRNGKey(args.seed), config)
     rows = run.read_evaluations(int(state.generation))
     run.write_evaluations(rows)
 

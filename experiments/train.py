@@ -14,7 +14,7 @@ import numpy as np
 from misco_jax.envs.tasks import TASKS
 from misco_jax.io import atomic_write_json
 from misco_jax.rl.config import PROTOCOLS, PPOConfig, PPOHyperparams
-from misco_jax.rl.controller import export_controller, save_controller
+from misco_jax.rl.controller import LoadedController, closed_loop_returns, export_controller, save_controller
 from misco_jax.rl.ppo import train
 from misco_jax.sim.body import as_body_grid
 from misco_jax.sim.scene import Capacity
@@ -87,17 +87,26 @@ def main(argv=None) -> list[dict]:
     if bar:
         bar.close()
 
-    results = []
+    exported, paths = [], []
     for i, (bi, seed) in enumerate(members):
         one = jax.tree.map(lambda x: x[i], controllers)
         params_i = jax.tree.map(lambda x: x[i], env_params.body)
         rel = os.path.join("controllers", f"body{bi}_seed{seed}.npz")
-        save_controller(os.path.join(args.out, rel),
-                        export_controller(env, env_params.replace(body=params_i), one, bodies[bi],
-                                          obs_clip=config.hyper.obs_clip, obs_eps=config.hyper.norm_eps))
+        arrays = export_controller(env, env_params.replace(body=params_i), one, bodies[bi],
+                                   obs_clip=config.hyper.obs_clip, obs_eps=config.hyper.norm_eps)
+        save_controller(os.path.join(args.out, rel), arrays)
+        exported.append(LoadedController(arrays, rel))
+        paths.append(rel)
+    # final_return: the saved file's own deterministic episode (eval reset key as in training)
+    eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)
+    final_returns = closed_loop_returns(env, env_params, exported, eval_keys)
+    results = []
+    for i, (bi, seed) in enumerate(members):
+        rel = paths[i]
         results.append({
             "task": args.task, "body": bodies[bi].tolist(), "seed": seed, "fitness": float(fitness[i]),
-            "final_return": float(metrics["final_return"][i]), "controller": rel, "protocol": args.protocol,
+            "final_return": float(final_returns[i]),
+            "final_return_in_graph": float(metrics["final_return"][i]), "controller": rel, "protocol": args.protocol,
             "updates": config.num_updates, "env_steps": config.env_steps,
             "eval_updates": metrics["eval_updates"].tolist(),
             "eval_returns": [None if np.isnan(v) else float(v) for v in metrics["eval_return"][i]],

@@ -21,7 +21,8 @@ not built. T = 3 gives 322,693 trainable parameters.
 Conventions. A body is an int array (..., 5, 5) of materials 0 empty, 1 rigid, 2 soft, 3 horizontal and
 4 vertical actuator; flattening is row-major (voxel v = 5 * row + col), and the one-hot code is 125-dim
 with material order 0..4 inside each voxel's block of 5. Task ids are int arrays of data (indexes into
-emb_y), so a new task mix never recompiles; out-of-range ids are clamped by JAX indexing, not checked.
+emb_y), so a new task mix never recompiles (keep one dtype, e.g. int32, and one batch size per compiled
+call); out-of-range ids are clamped by JAX indexing, not checked.
 
 API (all pure; keys explicit; jit/vmap-able; `config` is a leafless pytree, so `jax.jit(f)` takes it as
 an ordinary argument and a different config compiles a different program):

@@ -114,3 +114,34 @@ def load_controller(path) -> LoadedController:
     if missing:
         raise ValueError(f"{path}: controller file lacks {missing}")
     return LoadedController(arrays, path)
+
+
+def closed_loop_returns(env, env_params, controllers, reset_keys, max_steps: int | None = None) -> np.ndarray:
+    """One deterministic episode per member, driven on the host by the exported numpy controllers.
+
+    env_params is a population (env.make_batch_params), controllers a list of LoadedController (one per
+    member), reset_keys (B, 2). This is the return the saved file itself earns in misco-jax, which is
+    what the same file should earn in EvoGym; the in-graph evaluation during training runs the same
+    network through XLA, whose float32 rounding differs slightly, and long contact-rich episodes can
+    amplify that."""
+    import jax
+
+    axes = env.batch_axes()
+    reset = jax.jit(jax.vmap(env.reset, in_axes=(0, axes)))
+    step = jax.jit(jax.vmap(env.step_no_reset, in_axes=(0, 0, axes)))
+    masks = np.asarray(jax.vmap(env.obs_mask, in_axes=(axes,))(env_params))
+    n_act = np.asarray(env_params.body.n_actuators)
+    obs, state = reset(reset_keys, env_params)
+    population = len(controllers)
+    total, done = np.zeros(population), np.zeros(population, bool)
+    for _ in range(env.max_steps if max_steps is None else max_steps):
+        obs_np = np.asarray(obs)
+        actions = np.ones((population, env.action_size))
+        for i, ctrl in enumerate(controllers):
+            actions[i, :n_act[i]] = ctrl(obs_np[i][masks[i]])
+        obs, state, reward, terminated, _ = step(state, actions, env_params)
+        total += np.where(done, 0.0, np.asarray(reward))
+        done |= np.asarray(terminated)
+        if done.all():
+            break
+    return total
