@@ -269,7 +269,7 @@ def main(argv=None) -> int:
         gen_bar.update(1)
         best = {t: max(r["fitness"] for r in rows if r["task"] == t) for t in config.tasks}
         gen_bar.write(f"generation {gen}: best " + ", ".join(f"{t} {v:.3f}" for t, v in best.items())
-                      + f"; VAE {report['vae_updates']} updates, loss {report['vae_loss']:.1f}")
+                      + f"; VAE {report['vae_updates']} updates, loss {report['vae_loss']:.1f}", file=sys.stderr)
     gen_bar.close()
     summary = write_artefacts(run, config, rows)
     print_summary(summary, time.perf_counter() - t_start)
