@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import sys
+import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -42,7 +43,6 @@ def time_misco(task: str, bodies: list, updates: int) -> dict:
     config = PPOConfig(num_updates=updates)
     trainer, args = prepare(jax.random.PRNGKey(0), env, bodies, config)
     compile_s = trainer.compile(*args)
-    import time
     t0 = time.perf_counter()
     result = trainer.run(*args)
     jax.block_until_ready(result.fitness)

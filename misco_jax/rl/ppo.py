@@ -228,27 +228,6 @@ def evaluate(controller: Controller, env: Env, env_params: EnvParams, key, hyper
     return jax.lax.while_loop(running, one, init)[3]
 
 
-def rollout_positions(controller: Controller, env: Env, env_params: EnvParams, key, hyper: PPOHyperparams):
-    """A deterministic episode for pictures: mobile point positions (max_steps + 1, P, 2), the number of
-    steps taken and the return. Steps after the episode ended repeat its last positions."""
-    obs_mask, act_mask = env.obs_mask(env_params), env.action_mask(env_params)
-    obs, state = env.reset(key, env_params)
-
-    def one(c, _):
-        state, obs, total, done = c
-        mean = nets.action_mean(controller.params, _normalised_obs(controller.obs_rms, obs, obs_mask, hyper))
-        obs2, state2, reward, terminated, _ = env.step_no_reset(state, _env_action(mean, act_mask, env.dtype),
-                                                                env_params)
-        state = jax.tree.map(lambda a, b: jnp.where(done, a, b), state, state2)
-        obs = jnp.where(done, obs, obs2)
-        total = total + jnp.where(done, 0.0, reward)
-        return (state, obs, total, done | terminated), (state.sim.pos, ~done)
-
-    init = (state, obs, jnp.zeros((), env.dtype), jnp.array(False))
-    (_, _, total, _), (pos, live) = jax.lax.scan(one, init, None, length=env.max_steps)
-    return jnp.concatenate([state.sim.pos[None], pos]), jnp.sum(live), total
-
-
 def _evaluate_and_track(ls: LearnerState, env: Env, env_params: EnvParams, hyper, eval_key, mode):
     current = Controller(ls.params, ls.obs_rms)
     score = evaluate(current, env, env_params, eval_key, hyper)
