@@ -118,9 +118,12 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
 
     corners = pos[body.cell_points]  # (Cd, 4, 2)
     lo, hi = corners.min(axis=1), corners.max(axis=1)
-    overlap = jnp.all((lo[:, None, :] <= hi[None, :, :]) & (hi[:, None, :] >= lo[None, :, :]), axis=-1)
     surf = body.cell_surface
-    overlap = overlap & surf[:, None] & surf[None, :]
+    # Each mask below ends in a reduction over every condition: XLA-CPU cannot fuse a reduction into
+    # its consumers, so the mask is computed once, rather than re-fused (and recomputed) into each of
+    # the ~10 levels of the compaction's prefix scan (optimisation barriers are dropped on CPU).
+    box = (lo[:, None, :] <= hi[None, :, :]) & (hi[:, None, :] >= lo[None, :, :])
+    overlap = jnp.all(jnp.concatenate([box, (surf[:, None] & surf[None, :])[..., None]], axis=-1), axis=-1)
     iu, ju = np.triu_indices(cd, k=1)
     dd_mask = overlap.reshape(-1)[jnp.asarray(iu * cd + ju, dtype=jnp.int32)]  # unordered pairs i < j
 
@@ -137,7 +140,8 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     sid = jnp.where(inside, occ[jnp.clip(gy, 0, gh - 1), jnp.clip(gx, 0, gw - 1)], -1).reshape(cd, -1)
     sidc = jnp.maximum(sid, 0)
     t_lo, t_hi = terrain.cell_lo[layout].astype(dtype)[sidc], terrain.cell_hi[layout].astype(dtype)[sidc]
-    ds_overlap = (sid >= 0) & surf[:, None] & jnp.all((lo[:, None] <= t_hi) & (hi[:, None] >= t_lo), axis=-1)
+    t_box = (lo[:, None] <= t_hi) & (hi[:, None] >= t_lo)
+    ds_overlap = jnp.all(jnp.concatenate([t_box, ((sid >= 0) & surf[:, None])[..., None]], axis=-1), axis=-1)
     span = jnp.floor(exact_div(hi, 0.1)).astype(jnp.int32) - cell_lo
     window_overflow = jnp.any(surf[:, None] & (span > win - 2))
     ds_mask = ds_overlap.reshape(-1)
@@ -173,8 +177,8 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     tl, tr, br, bl = rel[..., 0, :], rel[..., 1, :], rel[..., 2, :], rel[..., 3, :]
     alpha, beta, gamma = _cross(tl, tr), _cross(tr, br), _cross(br, tl)
     delta, eps = _cross(tl, bl), _cross(bl, br)
-    inside_cell = ((gamma * alpha >= 0) & (gamma * beta >= 0)) | ((gamma * delta >= 0) & (gamma * eps >= 0))
-    hit = pvalid[:, None] & ~shared & inside_cell  # (K1, 4)
+    halves = jnp.stack([(gamma * alpha >= 0) & (gamma * beta >= 0), (gamma * delta >= 0) & (gamma * eps >= 0)], -1)
+    hit = jnp.any((pvalid[:, None] & ~shared)[..., None] & halves, axis=-1)  # (K1, 4) inside, as a reduction
 
     hsel, n_hits = compact(hit.reshape(-1), capacity.contacts)
     hvalid = jnp.arange(capacity.contacts) < n_hits
@@ -295,23 +299,43 @@ def _global_clamp(pos, body: SimBody):
     return edge_accumulate(pos, corr, body)
 
 
-def _rigid_clamp(pos, body: SimBody):
-    """EvoGym's sequential +-3% pass on rigid cells, as waves of disjoint updates (bit-identical)."""
+def _rigid_strain(d):
+    length = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    strain = exact_div(length, 0.1)
+    return length, (strain >= RIGID_MAX) | (strain <= RIGID_MIN), strain
 
-    def one_wave(i, p):
-        items = body.wave_points[i]
-        m = body.wave_mask[i]
-        a, b = items[:, 0], items[:, 1]
-        d = p[a] - p[b]
-        length = jnp.sqrt(jnp.sum(d * d, axis=-1))
-        safe = jnp.where(m, length, 1.0)
-        strain = exact_div(length, 0.1)
+
+def _rigid_clamp(pos, body: SimBody):
+    """EvoGym's sequential +-3% pass on rigid cells, bit-identical, in as few steps as it needs.
+
+    The items fall into waves of point-disjoint items (run in order, each wave vectorised, this is
+    the sequential loop). A wave whose items are all within +-3% changes nothing, so the loop jumps
+    from one wave that has a triggering item to the next one, checking all items at the current
+    positions each time: usually zero or one iteration instead of up to 36 (5x5)."""
+    a, b = body.rigid_items[:, 0], body.rigid_items[:, 1]
+    wave = body.rigid_item_wave
+
+    def next_wave(p, start):
+        _, trig, _ = _rigid_strain(p[a] - p[b])
+        return jnp.min(jnp.where(trig & (wave >= start), wave, body.n_waves))
+
+    def apply_wave(p, k):
+        d = p - p[body.wave_partner[k]]  # from either end of an item: -d at the other, bit for bit
+        length, trig, strain = _rigid_strain(d)
+        has = body.wave_has[k]
+        safe = jnp.where(has, length, 1.0)
         c1 = jnp.where(strain >= RIGID_MAX, (length - 0.1 * RIGID_MAX) / (safe * 2), 0.0)
         c2 = jnp.where(strain <= RIGID_MIN, (length - 0.1 * RIGID_MIN) / (safe * 2), 0.0)
-        c = d * jnp.where(m, c1 + c2, 0.0)[:, None]
-        return p.at[a].add(-RIGID_GAIN * c).at[b].add(RIGID_GAIN * c)
+        c = d * (c1 + c2)[:, None]
+        return jnp.where((has & trig)[:, None], p + -RIGID_GAIN * c, p)
 
-    return jax.lax.fori_loop(0, body.n_waves, one_wave, pos)
+    def step(carry):
+        p, k = carry
+        p = apply_wave(p, k)
+        return p, next_wave(p, k + 1)
+
+    out, _ = jax.lax.while_loop(lambda c: c[1] < body.n_waves, step, (pos, next_wave(pos, 0)))
+    return out
 
 
 def substep(state: SimState, targets, body: SimBody, terrain: Terrain, layout, capacity: Capacity):

@@ -51,11 +51,9 @@ class Capacity:
 
     @property
     def waves(self) -> int:
+        """Bound on rigid-clamp items (at most 4 per cell), hence on their waves."""
         return 4 * self.cells
 
-    @property
-    def wave_size(self) -> int:
-        return self.cells + 1
 
 
 @struct.dataclass
@@ -91,8 +89,10 @@ class SimBody:
     cell_points: jnp.ndarray  # (Cd, 4) int32 mobile point ids TL, TR, BR, BL
     cell_side_surface: jnp.ndarray  # (Cd, 4) bool
     cell_surface: jnp.ndarray  # (Cd,) bool surface cells of real cells
-    wave_points: jnp.ndarray  # (Wn, Ws, 2) int32 rigid clamp items per wave
-    wave_mask: jnp.ndarray  # (Wn, Ws) bool
+    rigid_items: jnp.ndarray  # (Ic, 2) int32 point pairs of the sequential rigid clamp, EvoGym order
+    rigid_item_wave: jnp.ndarray  # (Ic,) int32 wave of each item (n_waves for padding)
+    wave_partner: jnp.ndarray  # (Wn, Pm) int32 each point's partner in the wave's item (itself if none)
+    wave_has: jnp.ndarray  # (Wn, Pm) bool point belongs to an item of the wave
     n_waves: jnp.ndarray  # () int32
     unstable_pairs: jnp.ndarray  # (Cr, Cr) bool surface pairs at grid Chebyshev distance >= 2
     n_surface: jnp.ndarray  # () int32 robot surface cells
@@ -224,13 +224,19 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
 
     waves = rigid_waves(robot.rigid_items)
     n_waves = int(waves.max()) + 1 if len(waves) else 0
-    wave_points = np.zeros((capacity.waves, capacity.wave_size, 2), dtype=np.int32)
-    wave_mask = np.zeros((capacity.waves, capacity.wave_size), dtype=bool)
-    slot = np.zeros(capacity.waves, dtype=np.int64)
-    for item, wv in zip(robot.rigid_items, waves):
-        wave_points[wv, slot[wv]] = item
-        wave_mask[wv, slot[wv]] = True
-        slot[wv] += 1
+    n_items = len(robot.rigid_items)
+    if n_items > capacity.waves:  # a cell has at most 4 items, so this is a guard
+        raise ValueError(f"body has {n_items} rigid-clamp items, over the capacity of {capacity.waves}")
+    rigid_items = np.zeros((capacity.waves, 2), dtype=np.int32)
+    rigid_items[:, 1] = 1
+    rigid_items[:n_items] = robot.rigid_items
+    rigid_item_wave = np.full(capacity.waves, n_waves, dtype=np.int32)
+    rigid_item_wave[:n_items] = waves
+    wave_partner = np.tile(np.arange(pm, dtype=np.int32), (capacity.waves, 1))
+    wave_has = np.zeros((capacity.waves, pm), dtype=bool)
+    for (a, b), wv in zip(robot.rigid_items, waves):
+        wave_partner[wv, a], wave_partner[wv, b] = b, a
+        wave_has[wv, a] = wave_has[wv, b] = True
 
     rc = robot.cell_rc
     surf = robot.cell_surface
@@ -252,7 +258,8 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
         edge_points=edge_points, edge_rest=edge_rest, edge_stiffness=edge_k, edge_mask=edge_mask,
         edge_actuators=edge_act, point_edges=point_edges, point_edge_sign=point_sign,
         cell_points=cell_points, cell_side_surface=cell_side_surface, cell_surface=cell_surface,
-        wave_points=wave_points, wave_mask=wave_mask, n_waves=np.int32(n_waves),
+        rigid_items=rigid_items, rigid_item_wave=rigid_item_wave, wave_partner=wave_partner,
+        wave_has=wave_has, n_waves=np.int32(n_waves),
         unstable_pairs=unstable, n_surface=np.int32(surf.sum()), actuator_mask=act_mask,
         n_actuators=np.int32(len(robot.actuator_cells)), grid=padded_grid,
         grid_shape=np.array(grid.shape, dtype=np.int32),
