@@ -5,7 +5,11 @@ for EvoGym parity (networks and optimiser state stay float32 explicitly), and (2
 MISCO_JAX_ALLOW_FMA=1 is set, adds `--xla_cpu_max_isa=AVX` to XLA_FLAGS before JAX starts its CPU
 backend. XLA's CPU compiler otherwise contracts a*b+c into fused multiply-adds, whose different
 rounding breaks bit-level agreement with EvoGym's C++ build; exactly aligned contacts (a body
-landing flush on a voxel boundary) then resolve differently and trajectories drift apart."""
+landing flush on a voxel boundary) then resolve differently and trajectories drift apart. (3) Unless
+XLA_FLAGS already names it, it adds `--xla_cpu_experimental_ynn_fusion_type=` (no YNNPACK fusions):
+on the small batched reductions of the simulator and PPO, XLA's YNNPACK kernels were slower than its
+own (benchmarks/results/sim_throughput.json: +15 % sim, +39 % population PPO on the 2-core CPU). Set
+MISCO_JAX_KEEP_XLA_FLAGS=1 to leave XLA_FLAGS alone entirely."""
 import os
 import sys
 import warnings
@@ -21,13 +25,30 @@ def _backend_started() -> bool:
         return False
 
 
-if os.environ.get("MISCO_JAX_ALLOW_FMA", "0") != "1" and "xla_cpu_max_isa" not in os.environ.get("XLA_FLAGS", ""):
-    if _backend_started():
-        warnings.warn("misco_jax was imported after JAX started its backend, so XLA may fuse multiply-adds "
-                      "and float64 parity with EvoGym is no longer bit-level; import misco_jax first or set "
-                      "XLA_FLAGS=--xla_cpu_max_isa=AVX", RuntimeWarning, stacklevel=2)
-    else:
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_max_isa=AVX").strip()
+def _jaxlib_at_least(major: int, minor: int) -> bool:
+    from importlib import metadata
+    try:
+        parts = metadata.version("jaxlib").split(".")[:2]
+        return (int(parts[0]), int(parts[1])) >= (major, minor)
+    except Exception:  # not installed as a distribution, or an odd version string
+        return False
+
+
+def _add_xla_flag(flag: str) -> None:
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
+
+
+if os.environ.get("MISCO_JAX_KEEP_XLA_FLAGS", "0") != "1":
+    if os.environ.get("MISCO_JAX_ALLOW_FMA", "0") != "1" and "xla_cpu_max_isa" not in os.environ.get("XLA_FLAGS", ""):
+        if _backend_started():
+            warnings.warn("misco_jax was imported after JAX started its backend, so XLA may fuse multiply-adds "
+                          "and float64 parity with EvoGym is no longer bit-level; import misco_jax first or set "
+                          "XLA_FLAGS=--xla_cpu_max_isa=AVX", RuntimeWarning, stacklevel=2)
+        else:
+            _add_xla_flag("--xla_cpu_max_isa=AVX")
+    if ("xla_cpu_experimental_ynn_fusion_type" not in os.environ.get("XLA_FLAGS", "") and not _backend_started()
+            and _jaxlib_at_least(0, 10)):  # older XLA builds abort on a flag they do not know
+        _add_xla_flag("--xla_cpu_experimental_ynn_fusion_type=")
 
 import jax  # noqa: E402
 

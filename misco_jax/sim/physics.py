@@ -299,43 +299,26 @@ def _global_clamp(pos, body: SimBody):
     return edge_accumulate(pos, corr, body)
 
 
-def _rigid_strain(d):
-    length = jnp.sqrt(jnp.sum(d * d, axis=-1))
-    strain = exact_div(length, 0.1)
-    return length, (strain >= RIGID_MAX) | (strain <= RIGID_MIN), strain
-
-
 def _rigid_clamp(pos, body: SimBody):
-    """EvoGym's sequential +-3% pass on rigid cells, bit-identical, in as few steps as it needs.
+    """EvoGym's sequential +-3% pass on rigid cells, bit-identical, as waves of point-disjoint items.
 
-    The items fall into waves of point-disjoint items (run in order, each wave vectorised, this is
-    the sequential loop). A wave whose items are all within +-3% changes nothing, so the loop jumps
-    from one wave that has a triggering item to the next one, checking all items at the current
-    positions each time: usually zero or one iteration instead of up to 36 (5x5)."""
-    a, b = body.rigid_items[:, 0], body.rigid_items[:, 1]
-    wave = body.rigid_item_wave
+    Running the waves in order, each vectorised, is the sequential loop. Each wave is one pass over
+    the points, each point reading its partner in the wave's item (an item seen from its other end
+    gives -d, so both ends get EvoGym's update bit for bit): no scatter, one fused kernel per wave."""
 
-    def next_wave(p, start):
-        _, trig, _ = _rigid_strain(p[a] - p[b])
-        return jnp.min(jnp.where(trig & (wave >= start), wave, body.n_waves))
-
-    def apply_wave(p, k):
-        d = p - p[body.wave_partner[k]]  # from either end of an item: -d at the other, bit for bit
-        length, trig, strain = _rigid_strain(d)
+    def one_wave(k, p):
+        d = p - p[body.wave_partner[k]]
+        length = jnp.sqrt(jnp.sum(d * d, axis=-1))
         has = body.wave_has[k]
         safe = jnp.where(has, length, 1.0)
-        c1 = jnp.where(strain >= RIGID_MAX, (length - 0.1 * RIGID_MAX) / (safe * 2), 0.0)
-        c2 = jnp.where(strain <= RIGID_MIN, (length - 0.1 * RIGID_MIN) / (safe * 2), 0.0)
+        strain = exact_div(length, 0.1)
+        over, under = strain >= RIGID_MAX, strain <= RIGID_MIN
+        c1 = jnp.where(over, (length - 0.1 * RIGID_MAX) / (safe * 2), 0.0)
+        c2 = jnp.where(under, (length - 0.1 * RIGID_MIN) / (safe * 2), 0.0)
         c = d * (c1 + c2)[:, None]
-        return jnp.where((has & trig)[:, None], p + -RIGID_GAIN * c, p)
+        return jnp.where((has & (over | under))[:, None], p + -RIGID_GAIN * c, p)  # EvoGym moves only these
 
-    def step(carry):
-        p, k = carry
-        p = apply_wave(p, k)
-        return p, next_wave(p, k + 1)
-
-    out, _ = jax.lax.while_loop(lambda c: c[1] < body.n_waves, step, (pos, next_wave(pos, 0)))
-    return out
+    return jax.lax.fori_loop(0, body.n_waves, one_wave, pos)
 
 
 def substep(state: SimState, targets, body: SimBody, terrain: Terrain, layout, capacity: Capacity):

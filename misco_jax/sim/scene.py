@@ -89,8 +89,6 @@ class SimBody:
     cell_points: jnp.ndarray  # (Cd, 4) int32 mobile point ids TL, TR, BR, BL
     cell_side_surface: jnp.ndarray  # (Cd, 4) bool
     cell_surface: jnp.ndarray  # (Cd,) bool surface cells of real cells
-    rigid_items: jnp.ndarray  # (Ic, 2) int32 point pairs of the sequential rigid clamp, EvoGym order
-    rigid_item_wave: jnp.ndarray  # (Ic,) int32 wave of each item (n_waves for padding)
     wave_partner: jnp.ndarray  # (Wn, Pm) int32 each point's partner in the wave's item (itself if none)
     wave_has: jnp.ndarray  # (Wn, Pm) bool point belongs to an item of the wave
     n_waves: jnp.ndarray  # () int32
@@ -224,14 +222,8 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
 
     waves = rigid_waves(robot.rigid_items)
     n_waves = int(waves.max()) + 1 if len(waves) else 0
-    n_items = len(robot.rigid_items)
-    if n_items > capacity.waves:  # a cell has at most 4 items, so this is a guard
-        raise ValueError(f"body has {n_items} rigid-clamp items, over the capacity of {capacity.waves}")
-    rigid_items = np.zeros((capacity.waves, 2), dtype=np.int32)
-    rigid_items[:, 1] = 1
-    rigid_items[:n_items] = robot.rigid_items
-    rigid_item_wave = np.full(capacity.waves, n_waves, dtype=np.int32)
-    rigid_item_wave[:n_items] = waves
+    if n_waves > capacity.waves:  # a cell has at most 4 items, so this is a guard
+        raise ValueError(f"body needs {n_waves} rigid-clamp waves, over the capacity of {capacity.waves}")
     wave_partner = np.tile(np.arange(pm, dtype=np.int32), (capacity.waves, 1))
     wave_has = np.zeros((capacity.waves, pm), dtype=bool)
     for (a, b), wv in zip(robot.rigid_items, waves):
@@ -258,8 +250,7 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
         edge_points=edge_points, edge_rest=edge_rest, edge_stiffness=edge_k, edge_mask=edge_mask,
         edge_actuators=edge_act, point_edges=point_edges, point_edge_sign=point_sign,
         cell_points=cell_points, cell_side_surface=cell_side_surface, cell_surface=cell_surface,
-        rigid_items=rigid_items, rigid_item_wave=rigid_item_wave, wave_partner=wave_partner,
-        wave_has=wave_has, n_waves=np.int32(n_waves),
+        wave_partner=wave_partner, wave_has=wave_has, n_waves=np.int32(n_waves),
         unstable_pairs=unstable, n_surface=np.int32(surf.sum()), actuator_mask=act_mask,
         n_actuators=np.int32(len(robot.actuator_cells)), grid=padded_grid,
         grid_shape=np.array(grid.shape, dtype=np.int32),
