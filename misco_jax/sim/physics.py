@@ -38,6 +38,12 @@ def _cross(a, b):
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
+def _dot2(a, b):
+    """a . b over a last axis of 2, as an elementwise expression: bit-identical to jnp.sum(a * b, -1),
+    but XLA can fuse it into its producer and consumers (a reduction starts a kernel of its own)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
 def _perp(v):
     return jnp.stack([-v[..., 1], v[..., 0]], axis=-1)
 
@@ -83,13 +89,16 @@ _SIDE_END = np.array([1, 2, 3, 0], dtype=np.int32)
 
 
 def _pick(values: jnp.ndarray, index: jnp.ndarray) -> jnp.ndarray:
-    """values[k, index[k, ...]] along a small axis 1, by one-hot selection (vectorises, unlike gathers)."""
+    """values[k, index[k, ...]] along a small axis 1, as a chain of selects (vectorises and fuses,
+    unlike a gather or a one-hot reduction, which each start a kernel of their own)."""
     n = values.shape[1]
-    hot = index[..., None] == jnp.arange(n)  # (K, *idx, n)
-    rest = values.ndim - 2
-    hot = hot.reshape(hot.shape + (1,) * rest)
-    vals = values.reshape((values.shape[0],) + (1,) * (index.ndim - 1) + values.shape[1:])
-    return jnp.sum(jnp.where(hot, vals, jnp.zeros((), values.dtype)), axis=index.ndim)
+    rest = values.shape[2:]
+    idx = index.reshape(index.shape + (1,) * len(rest))
+    lead = (values.shape[0],) + (1,) * (index.ndim - 1)
+    out = jnp.broadcast_to(values[:, 0].reshape(lead + rest), index.shape + rest)
+    for j in range(1, n):
+        out = jnp.where(idx == j, values[:, j].reshape(lead + rest), out)
+    return out
 
 
 def compact(mask: jnp.ndarray, size: int):
@@ -216,7 +225,7 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     s = (-d1e[..., 1] * q[..., 0] + d1e[..., 0] * q[..., 1]) / safe
     crosses = (jnp.abs(det) >= PARALLEL_EPS) & (t >= 0) & (t <= 1) & (s >= 0) & (s <= 1)
     viable = surface & jnp.any(crosses, axis=1)  # (K2, 4)
-    seg_len = jnp.sqrt(jnp.sum(d2 * d2, axis=-1))
+    seg_len = jnp.sqrt(_dot2(d2, d2))
     dist = jnp.where(seg_len < 1e-6, 1000.0,
                      jnp.abs(_cross(d2, P[:, None, :] - ra)) / jnp.where(seg_len < 1e-6, 1.0, seg_len))
     best = jnp.argmin(jnp.where(viable, dist, jnp.inf), axis=1)  # first minimum wins ties
@@ -274,7 +283,7 @@ def instability(overlap: jnp.ndarray, body: SimBody) -> jnp.ndarray:
 def _spring_and_body_forces(x, w, rest, contact, body: SimBody):
     a, b = body.edge_points[:, 0], body.edge_points[:, 1]
     d = x[a] - x[b]
-    length = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    length = jnp.sqrt(_dot2(d, d))
     safe = jnp.where(body.edge_mask, length, 1.0)
     s = jnp.where(body.edge_mask, (length - rest) * body.edge_stiffness / safe, 0.0)
     force = edge_accumulate(jnp.zeros_like(x), s[:, None] * d, body)
@@ -290,7 +299,7 @@ def _spring_and_body_forces(x, w, rest, contact, body: SimBody):
 def _global_clamp(pos, body: SimBody):
     a, b = body.edge_points[:, 0], body.edge_points[:, 1]
     d = pos[a] - pos[b]
-    length = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    length = jnp.sqrt(_dot2(d, d))
     safe = jnp.where(body.edge_mask, length, 1.0)
     strain = length / body.edge_rest
     excess = jnp.where(strain > GLOBAL_MAX, length - GLOBAL_MAX * body.edge_rest,
@@ -308,7 +317,7 @@ def _rigid_clamp(pos, body: SimBody):
 
     def one_wave(k, p):
         d = p - p[body.wave_partner[k]]
-        length = jnp.sqrt(jnp.sum(d * d, axis=-1))
+        length = jnp.sqrt(_dot2(d, d))
         has = body.wave_has[k]
         safe = jnp.where(has, length, 1.0)
         strain = exact_div(length, 0.1)
@@ -328,7 +337,7 @@ def substep(state: SimState, targets, body: SimBody, terrain: Terrain, layout, c
     unstable = instability(overlap, body)
     a, b = body.edge_points[:, 0], body.edge_points[:, 1]
     d = pos[a] - pos[b]
-    length = jnp.sqrt(jnp.sum(d * d, axis=-1))
+    length = jnp.sqrt(_dot2(d, d))
     rest = length + RELAX * (targets - length)
 
     def f(x, w):
