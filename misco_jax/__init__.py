@@ -8,7 +8,8 @@ rounding breaks bit-level agreement with EvoGym's C++ build; exactly aligned con
 landing flush on a voxel boundary) then resolve differently and trajectories drift apart. (3) Unless
 XLA_FLAGS already names it, it adds `--xla_cpu_experimental_ynn_fusion_type=` (no YNNPACK fusions):
 on the small batched reductions of the simulator and PPO, XLA's YNNPACK kernels were slower than its
-own (benchmarks/results/sim_throughput.json: +15 % sim, +39 % population PPO on the 2-core CPU). Set
+own (measured in development on the 2-core CPU: about +15 % sim, +39 % population PPO; see
+DEVELOPERS.md, "Simulator speed on XLA-CPU"). Set
 MISCO_JAX_KEEP_XLA_FLAGS=1 to leave XLA_FLAGS alone entirely."""
 import os
 import sys

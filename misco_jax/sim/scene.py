@@ -55,7 +55,6 @@ class Capacity:
         return 4 * self.cells
 
 
-
 @struct.dataclass
 class Terrain:
     """The immobile world (surface cells, points, occupancy grid) and the start of its movable objects.
