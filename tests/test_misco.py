@@ -13,6 +13,7 @@ import pytest
 
 import misco_jax  # noqa: F401
 from misco_jax.algorithms import misco
+from misco_jax.algorithms.base import Evaluation
 from misco_jax.algorithms.pool import ab_select, add_to_pool, empty_pool
 from misco_jax.algorithms.propose import is_valid, propose
 from misco_jax.rl.config import PPOConfig
@@ -78,10 +79,10 @@ def test_bad_config_lists_choices():
 TINY_PPO = PPOConfig(num_envs=2, num_steps=8, num_minibatches=2, update_epochs=1, num_updates=1, eval_interval=100)
 
 
-def _fake_evaluate(task, bodies, config, progress=None):
+def _fake_evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):
     """A cheap stand-in for PPO (the loop's own logic is what this tests): fitness = actuator count."""
     fitness = np.array([float(np.isin(b, (3, 4)).sum()) for b in bodies])
-    return fitness, {"best_controller": None, "contact_overflow": 0}
+    return Evaluation(fitness, np.zeros(len(bodies), bool), lambda i: None)
 
 
 @pytest.mark.parametrize("algo", ["misco-a", "misco-b-no-vae", "misco-a-no-vae"])

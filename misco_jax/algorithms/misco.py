@@ -20,18 +20,17 @@ checkpoints as one object and a resumed run continues exactly. Behaviour follows
 from __future__ import annotations
 
 import dataclasses
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from misco_jax.algorithms.base import Algorithm, Proposal, numpy_rng, ppo_evaluate, run_generation, validate_common
 from misco_jax.algorithms.pool import Pool, ab_select, add_to_pool, empty_pool
 from misco_jax.algorithms.propose import propose
 from misco_jax.models import mecvae, umda
 from misco_jax.rl.config import PPOConfig
-from misco_jax.rl.ppo import train as ppo_train
 
 GROUPS = {
     "g1": ("Walker-v0", "Climber-v0", "DownStepper-v0"),
@@ -69,15 +68,8 @@ class MiscoConfig:
     def __post_init__(self):
         if self.algo not in ALGOS:
             raise ValueError(f"unknown algo {self.algo!r}; choose from {', '.join(sorted(ALGOS))}")
-        from misco_jax.envs.tasks import TASKS
-        if not self.tasks:
-            raise ValueError("at least one task is needed")
-        bad = [t for t in self.tasks if t not in TASKS]
-        if bad:
-            raise ValueError(f"unknown task(s) {bad}; choose from {', '.join(sorted(TASKS))}")
-        if len(set(self.tasks)) != len(self.tasks):
-            raise ValueError(f"tasks repeat: {self.tasks}")
-        for name in ("pop_size", "generations", "vae_updates_low", "vae_updates_high", "max_batch", "max_draws"):
+        validate_common(self)
+        for name in ("vae_updates_low", "vae_updates_high", "max_batch", "max_draws"):
             v = getattr(self, name)
             if not isinstance(v, int) or v <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
@@ -94,6 +86,10 @@ class MiscoConfig:
     @property
     def uses_vae(self) -> bool:
         return ALGOS[self.algo][1] is not None
+
+    @property
+    def budget(self) -> int:
+        return self.pop_size * self.generations
 
     @property
     def pool_capacity(self) -> int:
@@ -210,49 +206,40 @@ def init(key, config: MiscoConfig) -> MiscoState:
                       key=key, generation=jnp.int32(0))
 
 
-def default_evaluate(task: str, bodies: np.ndarray, config: MiscoConfig, progress=None):
-    """Fitness of each body: population PPO under config.ppo, every job with the same seed.
+class MiscoAlgorithm(Algorithm):
+    """MISCO-A/B and their ablations behind the common ask/tell contract (see base.py)."""
 
-    Returns (fitness (n,), extras) with extras['best_controller'] the exported controller (npz arrays)
-    of the fittest body and extras['contact_overflow'] the number of bodies whose training overflowed."""
-    import misco_jax
-    from misco_jax.rl.controller import export_controller
-    env = misco_jax.make(task)
-    keys = jnp.stack([jax.random.PRNGKey(config.ppo_seed)] * len(bodies))
-    env_params = env.make_batch_params(list(bodies))
-    controllers, fitness, metrics = ppo_train(keys, env, env_params, config.ppo, progress=progress)
-    best = int(np.argmax(fitness))
-    member = env_params.replace(body=jax.tree.map(lambda x: x[best], env_params.body))
-    exported = export_controller(env, member, jax.tree.map(lambda x: x[best], controllers), bodies[best],
-                                 obs_clip=config.ppo.hyper.obs_clip, obs_eps=config.ppo.hyper.norm_eps)
-    return fitness, {"best_controller": exported, "contact_overflow": int(np.sum(metrics["contact_overflow"]))}
+    def init(self, key) -> MiscoState:
+        return init(key, self.config)
+
+    def ask(self, state: MiscoState):
+        config, progs = self.config, programs_for(self.config)
+        k_propose = jax.random.split(state.key, 3)[1]
+        proposals = {}
+        for t, task in enumerate(config.tasks):
+            k_task = jax.random.fold_in(k_propose, t)
+            bodies, stats = propose(lambda i: progs.sample(state.params, jax.random.fold_in(k_task, i), t),
+                                    config.pop_size, numpy_rng(k_task), max_draws=config.max_draws)
+            proposals[task] = Proposal(bodies, stats=stats)
+        return state, proposals
+
+    def tell(self, state: MiscoState, proposals: dict, fitness: dict):
+        config, progs = self.config, programs_for(self.config)
+        generation = int(state.generation)
+        key, _, k_update = jax.random.split(state.key, 3)
+        pool = state.pool
+        for t, task in enumerate(config.tasks):
+            pool = add_to_pool(pool, t, proposals[task].bodies, fitness[task], generation)
+        n_updates = config.vae_updates(generation)
+        reset = bool(config.reset_adam_gen0 and generation == 0)
+        params, opt_state, loss = progs.update(state.params, state.opt_state, k_update, pool, jnp.int32(n_updates),
+                                               jnp.asarray(reset))
+        new_state = MiscoState(params=params, opt_state=opt_state, pool=pool, key=key,
+                               generation=jnp.int32(generation + 1))
+        return new_state, {"model_updates": n_updates, "model_loss": float(loss)}
 
 
-def step(state: MiscoState, config: MiscoConfig, evaluate=default_evaluate, progress=None):
-    """One generation. Returns (new state, report) where report['tasks'][task] holds the proposed
-    bodies, their fitness, proposal statistics and the seconds spent training them."""
-    progs = programs_for(config)
-    generation = int(state.generation)
-    key, k_propose, k_update = jax.random.split(state.key, 3)
-    report = {"generation": generation, "tasks": {}}
-    pool = state.pool
-    for t, task in enumerate(config.tasks):
-        k_task = jax.random.fold_in(k_propose, t)
-        rng = np.random.default_rng(np.asarray(jax.random.key_data(k_task) if jnp.issubdtype(
-            k_task.dtype, jax.dtypes.prng_key) else k_task).astype(np.uint64))
-        bodies, stats = propose(lambda i: progs.sample(state.params, jax.random.fold_in(k_task, i), t),
-                                config.pop_size, rng, max_draws=config.max_draws)
-        t0 = time.perf_counter()
-        fitness, extras = evaluate(task, bodies, config, progress)
-        seconds = time.perf_counter() - t0
-        fitness = np.nan_to_num(np.asarray(fitness, np.float64), nan=0.0, neginf=0.0, posinf=0.0)
-        pool = add_to_pool(pool, t, bodies, fitness, generation)
-        report["tasks"][task] = {"bodies": bodies, "fitness": fitness, "seconds": seconds, **stats, **extras}
-    n_updates = config.vae_updates(generation)
-    reset = bool(config.reset_adam_gen0 and generation == 0)
-    params, opt_state, loss = progs.update(state.params, state.opt_state, k_update, pool, jnp.int32(n_updates),
-                                           jnp.asarray(reset))
-    report.update(vae_updates=n_updates, vae_loss=float(loss))
-    new_state = MiscoState(params=params, opt_state=opt_state, pool=pool, key=key,
-                           generation=jnp.int32(generation + 1))
-    return new_state, report
+def step(state: MiscoState, config: MiscoConfig, evaluate=ppo_evaluate, progress=None):
+    """One generation of one run. Returns (new state, report) as base.run_generation reports it."""
+    [(state, report)] = run_generation([(MiscoAlgorithm(config), state)], evaluate, progress=progress)
+    return state, report

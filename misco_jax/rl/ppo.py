@@ -33,6 +33,7 @@ from misco_jax.envs.env import ACTION_HIGH, ACTION_LOW, Env, EnvParams, EnvState
 from misco_jax.rl import networks as nets
 from misco_jax.rl.config import PPOConfig, PPOHyperparams, lr_at
 from misco_jax.rl.normalize import RunningMeanStd, init_rms, normalize, scale_reward, update_rms
+from misco_jax.sharding import to_host
 
 NO_EVAL, PERIODIC_EVAL, FORCED_EVAL = 0, 1, 2
 METRICS = ("train_return", "train_episodes", "policy_loss", "value_loss", "entropy", "approx_kl",
@@ -327,19 +328,19 @@ class PopulationTrainer:
         for i, (first, n, at_eval_point) in enumerate(blocks):
             mode = FORCED_EVAL if i == len(blocks) - 1 else (PERIODIC_EVAL if at_eval_point else NO_EVAL)
             ls, metrics, score = block(ls, env_params, hyper, eval_keys, jnp.int32(n), jnp.int32(mode))
-            curves.append(jax.tree.map(lambda m: np.asarray(m)[:, :n], metrics))
+            curves.append(jax.tree.map(lambda m: to_host(m)[:, :n], metrics))
             if mode != NO_EVAL:
                 eval_updates.append(first + n - 1)
-                eval_scores.append(np.asarray(score))
+                eval_scores.append(to_host(score))
             if progress is not None:
                 progress(n, ls)
         controllers, fitness, final_return = finish(ls, env_params, hyper, eval_keys)
         metrics = {k: np.concatenate([c[k] for c in curves], axis=1) for k in METRICS}
-        metrics.update(final_return=np.asarray(final_return), eval_updates=np.asarray(eval_updates),
-                       eval_return=np.stack(eval_scores, axis=1), episodes=np.asarray(ls.episodes_done),
-                       contact_overflow=np.asarray(ls.contact_overflow),
+        metrics.update(final_return=to_host(final_return), eval_updates=np.asarray(eval_updates),
+                       eval_return=np.stack(eval_scores, axis=1), episodes=to_host(ls.episodes_done),
+                       contact_overflow=to_host(ls.contact_overflow),
                        env_steps=config.env_steps * int(keys.shape[0]))
-        return TrainResult(controllers=controllers, fitness=np.asarray(fitness), metrics=metrics)
+        return TrainResult(controllers=controllers, fitness=to_host(fitness), metrics=metrics)
 
 
 @functools.lru_cache(maxsize=16)

@@ -1,0 +1,264 @@
+"""The contract every design algorithm meets (init, ask, tell), and the driver that evaluates what they ask.
+
+A generation is `ask -> evaluate -> tell`:
+
+* `algo.ask(state)` returns, per task, a `Proposal`: the bodies to evaluate this generation (valid, and
+  new where the method requires it) and, for each, a fitness known without training (NaN where PPO must
+  train it; BO's code scores an invalid design -10 without a run, for instance);
+* the driver trains the bodies whose fitness is NaN with the population PPO; `run_generation` does this
+  for many runs at once, concatenating every run's bodies of one task into one PPO batch;
+* `algo.tell(state, proposals, fitness)` records the results (every evaluated body joins the state's pool) and
+  updates the method's model.
+
+State contract: a flax struct pytree of arrays whose shapes depend only on the config, with a
+`pool: Pool` (every evaluated body per task, in evaluation order) and `generation` (() int32, generations
+completed). `algo.init(key)` therefore also serves as the template an orbax checkpoint restores into.
+A method whose natural state is Python objects (NEAT genomes) stores them serialised in a fixed-capacity
+uint8 array. Single-task methods given several tasks run one independent search per task."""
+from __future__ import annotations
+
+import abc
+import dataclasses
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from misco_jax.rl.config import PPOConfig
+from misco_jax.sharding import replicate, shard_leading, to_host
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """Settings every algorithm has. `budget` = pop_size * generations evaluations per task."""
+
+    tasks: tuple = ("Walker-v0",)
+    algo: str = ""
+    pop_size: int = 25
+    generations: int = 40
+    ppo: PPOConfig = PPOConfig()
+    ppo_seed: int = 1  # every PPO job is seeded alike, as the authors' code seeds torch with 1 in every job
+
+    def __post_init__(self):
+        validate_common(self)
+
+    @property
+    def budget(self) -> int:
+        return self.pop_size * self.generations
+
+
+def validate_common(config) -> None:
+    from misco_jax.envs.tasks import TASKS
+    if not config.tasks:
+        raise ValueError("at least one task is needed")
+    bad = [t for t in config.tasks if t not in TASKS]
+    if bad:
+        raise ValueError(f"unknown task(s) {bad}; choose from {', '.join(sorted(TASKS))}")
+    if len(set(config.tasks)) != len(config.tasks):
+        raise ValueError(f"tasks repeat: {config.tasks}")
+    for name in ("pop_size", "generations"):
+        v = getattr(config, name)
+        if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+            raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    if not isinstance(config.ppo, PPOConfig):
+        raise ValueError(f"ppo must be a PPOConfig, got {type(config.ppo).__name__}")
+
+
+@dataclasses.dataclass
+class Proposal:
+    """One task's bodies for this generation: bodies (n, H, W) int64 and preset (n,) float64 fitness
+    (NaN: train it with PPO). stats: anything worth logging (draws, fallbacks)."""
+
+    bodies: np.ndarray
+    preset: np.ndarray | None = None
+    stats: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        self.bodies = np.asarray(self.bodies, np.int64).reshape((-1,) + np.shape(self.bodies)[-2:])
+        if self.preset is None:
+            self.preset = np.full(len(self.bodies), np.nan)
+        self.preset = np.asarray(self.preset, np.float64)
+        if self.preset.shape != (len(self.bodies),):
+            raise ValueError(f"preset has shape {self.preset.shape}, expected ({len(self.bodies)},)")
+
+
+class Algorithm(abc.ABC):
+    """A design algorithm for `config.tasks`. Subclasses implement init, ask and tell."""
+
+    def __init__(self, config):
+        self.config = config
+
+    @abc.abstractmethod
+    def init(self, key):
+        """The state before generation 0 (also the checkpoint template)."""
+
+    @abc.abstractmethod
+    def ask(self, state) -> tuple[object, dict[str, Proposal]]:
+        """(state, {task: Proposal}) for the next generation. A task whose budget is spent may be absent."""
+
+    @abc.abstractmethod
+    def tell(self, state, proposals: dict[str, Proposal], fitness: dict[str, np.ndarray]) -> tuple[object, dict]:
+        """Record the fitness of every body ask proposed (fitness[task] aligned with proposals[task].bodies,
+        presets included) and update the model.
+        Must add every proposed body to state.pool and advance state.generation. Returns (state, info)."""
+
+    def evaluations(self, state) -> dict[str, int]:
+        return {t: int(c) for t, c in zip(self.config.tasks, np.asarray(state.pool.count))}
+
+    def done(self, state) -> bool:
+        """True after `generations` generations, or (generations_bound False) once every task has spent its
+        budget of evaluations."""
+        if self.generations_bound:
+            return int(state.generation) >= self.config.generations
+        return all(n >= self.config.budget for n in self.evaluations(state).values())
+
+    # MISCO and the model-based methods run exactly `generations` generations; GA runs until its budget of
+    # evaluations is spent (survivors are not re-evaluated, so it takes more generations).
+    generations_bound = True
+
+
+# ------------------------------------------------------------------------------------------- helpers
+def numpy_rng(key) -> np.random.Generator:
+    """A numpy Generator seeded from a JAX key, for host-side sampling that must follow the run's seed."""
+    key = jnp.asarray(key)
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    return np.random.default_rng(np.asarray(key).astype(np.uint64))
+
+
+def sample_unique(draw: Callable[[], np.ndarray], count: int, seen: set, *, max_tries: int = 100_000) -> np.ndarray:
+    """`count` bodies from draw() (each valid) whose hashes are not in `seen`; adds them to `seen`."""
+    from misco_jax.algorithms.propose import body_hash
+    out = []
+    for _ in range(max_tries):
+        if len(out) == count:
+            break
+        body = np.asarray(draw(), np.int64)
+        h = body_hash(body)
+        if h not in seen:
+            seen.add(h)
+            out.append(body)
+    if len(out) < count:
+        raise RuntimeError(f"found only {len(out)} of {count} new valid bodies in {max_tries} draws")
+    return np.stack(out) if out else np.zeros((0, 5, 5), np.int64)
+
+
+def pool_hashes(pool, task: int) -> set:
+    """Hashes of every body already evaluated for one task."""
+    from misco_jax.algorithms.propose import body_hash
+    n = int(pool.count[task])
+    return {body_hash(b) for b in np.asarray(pool.bodies[task, :n])}
+
+
+# ------------------------------------------------------------------------------------------- evaluation
+@dataclasses.dataclass
+class Evaluation:
+    """Fitness of n bodies of one task, and a way to export any one's controller."""
+
+    fitness: np.ndarray  # (n,)
+    contact_overflow: np.ndarray  # (n,) bool
+    export: Callable[[int], dict]  # i -> the npz arrays of body i's controller (rl.controller layout)
+
+
+def bucket_size(n: int, multiple: int = 8) -> int:
+    """Round a batch up so a few shapes serve every generation (each shape compiles once)."""
+    return max(multiple, -(-n // multiple) * multiple)
+
+
+def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *, mesh=None, progress=None,
+                 pad_multiple: int = 8) -> Evaluation:
+    """Train one PPO controller per body (population PPO, every member seeded `ppo_seed`).
+
+    The batch is padded (with copies of the first body, whose results are dropped) to a multiple of
+    `pad_multiple` and of the mesh's device count, so generations of varying size reuse compiled
+    programs and the body axis splits evenly. With a mesh (axis 'bodies'), the population is sharded
+    over its devices; every member is independent, so results do not depend on the split."""
+    import misco_jax
+    from misco_jax.rl.controller import export_controller
+    from misco_jax.rl.ppo import train as ppo_train
+    bodies = np.asarray(bodies, np.int64)
+    n = len(bodies)
+    if n == 0:
+        return Evaluation(np.zeros(0), np.zeros(0, bool), lambda i: {})
+    multiple = pad_multiple
+    if mesh is not None:
+        d = int(mesh.devices.size)
+        multiple = -(-multiple // d) * d
+    padded = np.concatenate([bodies, np.repeat(bodies[:1], bucket_size(n, multiple) - n, axis=0)])
+    env = misco_jax.make(task)
+    env_params = env.make_batch_params(list(padded))
+    keys = jnp.stack([jax.random.PRNGKey(ppo_seed)] * len(padded))
+    host_params = env_params
+    if mesh is not None:
+        keys, body = shard_leading((keys, env_params.body), mesh)
+        env_params = env_params.replace(body=body, terrain=replicate(env_params.terrain, mesh))
+    controllers, fitness, metrics = ppo_train(keys, env, env_params, ppo, progress=progress)
+    fitness = to_host(fitness).astype(np.float64)[:n]
+    overflow = to_host(metrics["contact_overflow"])[:n] > 0
+
+    def export(i: int) -> dict:
+        member = host_params.replace(body=jax.tree.map(lambda x: np.asarray(x)[i], host_params.body))
+        return export_controller(env, member, jax.tree.map(lambda x: to_host(x)[i], controllers), bodies[i],
+                                 obs_clip=ppo.hyper.obs_clip, obs_eps=ppo.hyper.norm_eps)
+
+    return Evaluation(fitness, overflow, export)
+
+
+def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None):
+    """One generation of several runs at once: members is a list of (algorithm, state).
+
+    Every run asks; the bodies of each task that need training are concatenated across runs into one PPO
+    population (the runs must share the PPO settings); then every run is told its fitness. Returns a list of
+    (new state, report), report['tasks'][task] holding bodies, fitness, seconds (the task's training time,
+    shared out per body), best_controller (export of the run's fittest new body, or None), contact_overflow
+    and the proposal's stats."""
+    if not members:
+        return []
+    ppo, seed = members[0][0].config.ppo, members[0][0].config.ppo_seed
+    for algo, _ in members:
+        if algo.config.ppo != ppo or algo.config.ppo_seed != seed:
+            raise ValueError("runs evaluated together must share their PPO settings and seed")
+    asked = []
+    for algo, state in members:
+        generation = int(state.generation)
+        state, proposals = algo.ask(state)
+        asked.append((state, proposals, generation))
+    tasks = list(dict.fromkeys(t for _, props, _ in asked for t in props))
+    fitness = [{t: p.preset.copy() for t, p in props.items()} for _, props, _ in asked]
+    extras = [{} for _ in asked]
+    for task in tasks:
+        where, bodies = [], []
+        for m, (_, props, _) in enumerate(asked):
+            if task in props:
+                for i in np.flatnonzero(np.isnan(props[task].preset)):
+                    where.append((m, int(i)))
+                    bodies.append(props[task].bodies[i])
+        t0 = time.perf_counter()
+        ev = evaluate(task, np.stack(bodies) if bodies else np.zeros((0, 5, 5), np.int64), ppo, seed, mesh=mesh,
+                      progress=progress)
+        seconds = time.perf_counter() - t0
+        per_member: dict[int, list[tuple[int, int]]] = {}
+        for j, (m, i) in enumerate(where):
+            fitness[m][task][i] = ev.fitness[j]
+            per_member.setdefault(m, []).append((i, j))
+        for m, (_, props, _) in enumerate(asked):
+            if task not in props:
+                continue
+            trained = per_member.get(m, [])
+            best = max(trained, key=lambda ij: ev.fitness[ij[1]], default=None)
+            extras[m][task] = {
+                "seconds": seconds * len(trained) / max(len(where), 1),
+                "best_controller": ev.export(best[1]) if best is not None else None,
+                "contact_overflow": int(sum(ev.contact_overflow[j] for _, j in trained)),
+            }
+    out = []
+    for m, ((algo, _), (state, props, generation)) in enumerate(zip(members, asked)):
+        fit = {t: np.nan_to_num(f, nan=0.0, neginf=0.0, posinf=0.0) for t, f in fitness[m].items()}
+        state, info = algo.tell(state, props, fit)
+        report = {"generation": generation, **info, "tasks": {}}
+        for task, p in props.items():
+            report["tasks"][task] = {"bodies": p.bodies, "fitness": fit[task], **p.stats, **extras[m][task]}
+        out.append((state, report))
+    return out
