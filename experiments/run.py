@@ -12,7 +12,10 @@ import misco_jax  # noqa: F401  (x64 and XLA flags before JAX starts)
 import jax
 import numpy as np
 
-from misco_jax.algorithms.misco import ALGOS, GROUPS, MiscoConfig, MiscoState, init, step
+from misco_jax.algorithms import registry
+from misco_jax.algorithms.base import run_generation
+from misco_jax.algorithms.misco import ALGOS as MISCO_ALGOS
+from misco_jax.algorithms.misco import GROUPS
 from misco_jax.envs.tasks import TASKS
 from misco_jax.io import atomic_write_bytes, atomic_write_json
 from misco_jax.rl.config import PPOConfig
@@ -41,8 +44,8 @@ def parse_tasks(text: str) -> tuple[str, ...]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__)
-    p.add_argument("--algo", default="misco-a", choices=sorted(ALGOS), metavar="ALGO",
-                   help="one of: " + ", ".join(sorted(ALGOS)))
+    p.add_argument("--algo", default="misco-a", choices=registry.ALGORITHMS, metavar="ALGO",
+                   help="one of: " + ", ".join(registry.ALGORITHMS))
     p.add_argument("--tasks", default="g1", help=f"a group ({', '.join(GROUPS)}) or comma-separated task names")
     p.add_argument("--preset", default="smoke", choices=sorted(PRESETS),
                    help="paper: the full budget; smoke (default): g1, 8 bodies/task, 2 generations, 20 PPO "
@@ -50,7 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--generations", type=int, default=None, help="override the preset's generations")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--selection", choices=["code", "paper"], default="code",
-                   help="A-B balancing as coded (default) or the paper's fixed alpha = 0.7 with softmax(f)")
+                   help="MISCO: A-B balancing as coded (default) or the paper's fixed alpha = 0.7 with softmax(f)")
     p.add_argument("--nca-update", choices=["residual", "concat"], default="residual")
     p.add_argument("--attention-mask", choices=["code", "local"], default="code")
     p.add_argument("--out", default=None, help="run directory (default runs/<algo>-<tasks>-seed<seed>)")
@@ -59,18 +62,42 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def make_config(args) -> MiscoConfig:
-    preset = dict(PRESETS[args.preset])
-    if args.generations is not None:
-        preset["generations"] = args.generations
-    return MiscoConfig(tasks=parse_tasks(args.tasks), algo=args.algo, selection=args.selection,
-                       nca_update=args.nca_update, attention_mask=args.attention_mask, **preset)
+def preset_fields(algo: str, preset: str, generations=None) -> dict:
+    """The preset's settings for one algorithm: the common ones, then the algorithm's own overrides."""
+    fields = dict(PRESETS[preset])
+    if algo not in MISCO_ALGOS:
+        import importlib
+        fields.update(getattr(importlib.import_module(registry.BASELINES[algo]), "PRESET_OVERRIDES", {}).get(preset, {}))
+    if generations is not None:
+        fields["generations"] = generations
+    return fields
 
 
-def config_record(config: MiscoConfig, args) -> dict:
+def build_config(algo: str, tasks: str, preset: str, generations=None, **flags):
+    """The algorithm's config; flags it has no field for (MISCO's --selection for GA, say) are ignored."""
+    return registry.make_config(algo, tasks=parse_tasks(tasks), **preset_fields(algo, preset, generations), **flags)
+
+
+def make_config(args):
+    return build_config(args.algo, args.tasks, args.preset, args.generations, selection=args.selection,
+                        nca_update=args.nca_update, attention_mask=args.attention_mask)
+
+
+def config_record(config, preset: str, seed: int) -> dict:
     rec = json.loads(json.dumps(dataclasses.asdict(config), default=lambda o: o.tolist() if hasattr(o, "tolist")
                                 else str(o)))
-    return {"format": FORMAT, "preset": args.preset, "seed": args.seed, "config": rec}
+    return {"format": FORMAT, "preset": preset, "seed": seed, "config": rec}
+
+
+def default_out(algo: str, tasks: str, config, seed: int) -> str:
+    name = tasks if tasks in GROUPS else "-".join(t.split("-")[0].lower() for t in config.tasks)
+    return os.path.join("runs", f"{algo}-{name}-seed{seed}")
+
+
+def use_compilation_cache() -> None:
+    cache = os.environ.get("MISCO_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "misco_jax", "jax"))
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 
 # ------------------------------------------------------------------------------------------- run directory
@@ -86,14 +113,14 @@ class RunDir:
         import orbax.checkpoint as ocp
         return ocp.CheckpointManager(os.path.abspath(self.ckpt), options=ocp.CheckpointManagerOptions(max_to_keep=2))
 
-    def save_state(self, state: MiscoState) -> None:
+    def save_state(self, state) -> None:
         import orbax.checkpoint as ocp
         mgr = self.manager()
         mgr.save(int(state.generation), args=ocp.args.StandardSave(state), force=True)
         mgr.wait_until_finished()
         mgr.close()
 
-    def load_state(self, template: MiscoState) -> MiscoState:
+    def load_state(self, template):
         import orbax.checkpoint as ocp
         mgr = self.manager()
         step_ = mgr.latest_step()
@@ -129,7 +156,7 @@ class RunDir:
         atomic_write_bytes(self.file("evaluations.jsonl"), "".join(json.dumps(r) + "\n" for r in rows).encode())
 
 
-def write_pool(run: RunDir, state: MiscoState, tasks) -> None:
+def write_pool(run: RunDir, state, tasks) -> None:
     import io
     pool = state.pool
     buf = io.BytesIO()
@@ -162,7 +189,7 @@ def rollout_frames(task: str, controller: LoadedController, every: int = 4):
     return np.stack(frames), robot_cells, cells[env.capacity.cells:], t_polys, total
 
 
-def write_artefacts(run: RunDir, config: MiscoConfig, rows: list[dict]) -> list[dict]:
+def write_artefacts(run: RunDir, config, rows: list[dict]) -> list[dict]:
     from misco_jax import metrics, viz
     summary = []
     curves_best, curves_cfta, kdes = {}, {}, {}
@@ -201,6 +228,85 @@ def print_summary(summary: list[dict], seconds: float) -> None:
     print(f"({seconds:.0f} s)", file=sys.stderr)
 
 
+# ------------------------------------------------------------------------------------------- one run
+class RunError(RuntimeError):
+    """A run directory that cannot be started or resumed as asked; the message says why."""
+
+
+class Run:
+    """One run's bookkeeping (checkpoints, evaluations, pool, artefacts), shared by run and sweep.
+
+    write=False (the other processes of a multi-host sweep): only the checkpoint, which orbax saves
+    collectively, is touched; process 0 writes everything else."""
+
+    def __init__(self, out: str, config, preset: str, seed: int, resume: bool, write: bool = True):
+        self.dir, self.config, self.seed, self.write = RunDir(out), config, seed, write
+        self.algo = registry.make_algorithm(config)
+        self.record = config_record(config, preset, seed)
+        run = self.dir
+        if resume:
+            if not os.path.exists(run.file("config.json")):
+                raise RunError(f"--resume: {out} holds no run (no config.json)")
+            with open(run.file("config.json")) as fh:
+                saved = json.load(fh)
+            if saved != self.record:
+                diff = sorted(k for k in set(saved.get("config", {})) | set(self.record["config"])
+                              if saved.get("config", {}).get(k) != self.record["config"].get(k))
+                extra = [k for k in ("format", "preset", "seed") if saved.get(k) != self.record.get(k)]
+                raise RunError(f"--resume: {out} was started with different settings ({', '.join(extra + diff)}); "
+                               "pass the same flags, or choose another --out")
+            template = self.algo.init(jax.random.PRNGKey(seed))
+            ckpt = os.path.isdir(run.ckpt) and os.listdir(run.ckpt)
+            self.state = run.load_state(template) if ckpt else template
+        else:
+            if os.path.exists(run.file("config.json")):
+                raise RunError(f"{out} already holds a run; use --resume to continue it or choose another --out")
+            if write:
+                os.makedirs(out, exist_ok=True)
+                atomic_write_json(run.file("config.json"), self.record)
+            self.state = self.algo.init(jax.random.PRNGKey(seed))
+        self.rows = run.read_evaluations(int(self.state.generation))
+        if write:
+            run.write_evaluations(self.rows)
+
+    @property
+    def done(self) -> bool:
+        return self.algo.done(self.state)
+
+    def evaluations(self) -> int:
+        return sum(self.algo.evaluations(self.state).values())
+
+    def record_generation(self, state, report) -> str:
+        """Log one generation's results, then checkpoint; returns a one-line progress message."""
+        gen, run = report["generation"], self.dir
+        for task, rep in report["tasks"].items():
+            previous = [r["fitness"] for r in self.rows if r["task"] == task]
+            per_body = rep.get("seconds", 0.0) / max(len(rep["bodies"]), 1)
+            for body, fit in zip(rep["bodies"], rep["fitness"]):
+                self.rows.append({"task": task, "generation": gen, "body": np.asarray(body).tolist(),
+                                  "fitness": float(fit), "seconds": per_body})
+            if self.write and rep.get("best_controller") is not None and (
+                    not previous or max(rep["fitness"]) > max(previous)):
+                save_controller(run.file("best", f"{task}.npz"), rep["best_controller"])
+            if rep.get("contact_overflow"):
+                print(f"warning: {self.algo.config.algo} {task} generation {gen}: {rep['contact_overflow']} bodies "
+                      "overflowed a contact buffer during training", file=sys.stderr)
+        if self.write:
+            run.write_evaluations(self.rows)
+            write_pool(run, state, self.config.tasks)
+        run.save_state(state)
+        self.state = state
+        best = {t: max((r["fitness"] for r in self.rows if r["task"] == t), default=float("nan"))
+                for t in self.config.tasks}
+        model = f"; model {report['model_updates']} updates, loss {report['model_loss']:.1f}" \
+            if "model_updates" in report else ""
+        return f"{self.config.algo} generation {gen}: best " + ", ".join(f"{t} {v:.3f}" for t, v in best.items()) \
+            + model
+
+    def finish(self) -> list[dict]:
+        return write_artefacts(self.dir, self.config, self.rows)
+
+
 # ------------------------------------------------------------------------------------------- main
 def main(argv=None) -> int:
     parser = build_parser()
@@ -209,69 +315,31 @@ def main(argv=None) -> int:
         config = make_config(args)
     except ValueError as e:
         parser.error(str(e))
-    tasks_name = args.tasks if args.tasks in GROUPS else "-".join(t.split("-")[0].lower() for t in config.tasks)
-    out = args.out or os.path.join("runs", f"{args.algo}-{tasks_name}-seed{args.seed}")
-    run = RunDir(out)
-    record = config_record(config, args)
-    cache = os.environ.get("MISCO_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "misco_jax", "jax"))
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-    if args.resume:
-        if not os.path.exists(run.file("config.json")):
-            parser.error(f"--resume: {out} holds no run (no config.json)")
-        with open(run.file("config.json")) as fh:
-            saved = json.load(fh)
-        if saved != record:
-            diff = sorted(k for k in set(saved.get("config", {})) | set(record["config"])
-                          if saved.get("config", {}).get(k) != record["config"].get(k))
-            extra = [k for k in ("format", "preset", "seed") if saved.get(k) != record.get(k)]
-            parser.error(f"--resume: {out} was started with different settings ({', '.join(extra + diff)}); "
-                         "pass the same flags, or choose another --out")
-        template = init(jax.random.PRNGKey(args.seed), config)
-        try:
-            state = run.load_state(template) if os.path.isdir(run.ckpt) and os.listdir(run.ckpt) else template
-        except RuntimeError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-    else:
-        if os.path.exists(run.file("config.json")):
-            parser.error(f"{out} already holds a run; use --resume to continue it or choose another --out")
-        os.makedirs(out, exist_ok=True)
-        atomic_write_json(run.file("config.json"), record)
-        state = init(jax.random.PRNGKey(args.seed), config)
-    rows = run.read_evaluations(int(state.generation))
-    run.write_evaluations(rows)
+    out = args.out or default_out(args.algo, args.tasks, config, args.seed)
+    use_compilation_cache()
+    try:
+        run = Run(out, config, args.preset, args.seed, args.resume)
+    except RunError as e:
+        parser.error(str(e))
+    except RuntimeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
 
     from tqdm import tqdm
     t_start = time.perf_counter()
-    gen_bar = tqdm(total=config.generations, initial=int(state.generation), desc=f"{args.algo} generations",
-                   unit="gen", file=sys.stderr, disable=args.no_progress)
-    while int(state.generation) < config.generations:
-        gen = int(state.generation)
-        train_bar = tqdm(total=config.ppo.num_updates * len(config.tasks), desc=f"gen {gen} PPO", unit="update",
-                         file=sys.stderr, leave=False, disable=args.no_progress)
-        state, report = step(state, config, progress=lambda n, _: train_bar.update(n))
+    total = config.budget * len(config.tasks)
+    bar = tqdm(total=total, initial=run.evaluations(), desc=f"{args.algo} evaluations", unit="eval", file=sys.stderr,
+               disable=args.no_progress)
+    while not run.done:
+        train_bar = tqdm(total=config.ppo.num_updates * len(config.tasks), desc=f"gen {int(run.state.generation)} PPO",
+                         unit="update", file=sys.stderr, leave=False, disable=args.no_progress)
+        [(state, report)] = run_generation([(run.algo, run.state)], progress=lambda n, _: train_bar.update(n))
         train_bar.close()
-        for task, rep in report["tasks"].items():
-            previous = [r["fitness"] for r in rows if r["task"] == task]
-            for body, fit in zip(rep["bodies"], rep["fitness"]):
-                rows.append({"task": task, "generation": gen, "body": np.asarray(body).tolist(),
-                             "fitness": float(fit), "seconds": rep["seconds"] / len(rep["bodies"])})
-            if not previous or float(np.max(rep["fitness"])) > max(previous):
-                save_controller(run.file("best", f"{task}.npz"), rep["best_controller"])
-            if rep["contact_overflow"]:
-                print(f"warning: {task} generation {gen}: {rep['contact_overflow']} bodies overflowed a contact "
-                      "buffer during training", file=sys.stderr)
-        run.write_evaluations(rows)
-        write_pool(run, state, config.tasks)
-        run.save_state(state)
-        gen_bar.update(1)
-        best = {t: max(r["fitness"] for r in rows if r["task"] == t) for t in config.tasks}
-        gen_bar.write(f"generation {gen}: best " + ", ".join(f"{t} {v:.3f}" for t, v in best.items())
-                      + f"; VAE {report['vae_updates']} updates, loss {report['vae_loss']:.1f}", file=sys.stderr)
-    gen_bar.close()
-    summary = write_artefacts(run, config, rows)
+        message = run.record_generation(state, report)
+        bar.update(run.evaluations() - bar.n)
+        bar.write(message, file=sys.stderr)
+    bar.close()
+    summary = run.finish()
     print_summary(summary, time.perf_counter() - t_start)
     print(f"run directory: {out}", file=sys.stderr)
     return 0

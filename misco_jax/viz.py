@@ -118,3 +118,85 @@ def plot_curves(curves: dict, path, ylabel: str, xlabel: str = "evaluations", ti
     ax.grid(alpha=0.3)
     _save_figure(fig, path, dpi=110, bbox_inches="tight")
     plt.close(fig)
+
+
+def plot_band_curves(curves: dict, path, ylabel: str, xlabel: str = "evaluations", title: str | None = None,
+                     band: str = "minmax", colours: dict | None = None, integer_x: bool = False) -> None:
+    """curves: label -> (x, y) with y (N,) or (R, N) runs; the mean line, and with R > 1 a band over runs.
+
+    band "minmax" shades min..max over runs, "std" mean +- the sample standard deviation (ddof 1), "none"
+    no band. Line and band share one colour per label (`colours` label -> colour, else the tab cycle);
+    `integer_x` puts x ticks at whole numbers only (evaluation counts); the legend goes outside the axes
+    when there are many labels."""
+    if band not in ("minmax", "std", "none"):
+        raise ValueError(f"band must be 'minmax', 'std' or 'none', got {band!r}")
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.6, 3.4))
+    cycle = plt.get_cmap("tab10" if len(curves) <= 10 else "tab20").colors
+    for i, (label, (x, y)) in enumerate(curves.items()):
+        colour = (colours or {}).get(label, cycle[i % len(cycle)])
+        x = np.asarray(x, dtype=float)
+        y = np.atleast_2d(np.asarray(y, dtype=float))
+        ax.plot(x, y.mean(axis=0), label=label, color=colour, linewidth=1.4)
+        if y.shape[0] > 1 and band == "minmax":
+            ax.fill_between(x, y.min(axis=0), y.max(axis=0), color=colour, alpha=0.18, linewidth=0)
+        elif y.shape[0] > 1 and band == "std":
+            m, s = y.mean(axis=0), y.std(axis=0, ddof=1)
+            ax.fill_between(x, m - s, m + s, color=colour, alpha=0.18, linewidth=0)
+    if integer_x:
+        from matplotlib.ticker import MaxNLocator
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if title:
+        ax.set_title(title, fontsize=9)
+    if len(curves) > 6:
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
+    elif curves:
+        ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    _save_figure(fig, path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+
+
+def plot_radar(values: dict, axes_labels, path, title: str | None = None, colours: dict | None = None) -> None:
+    """values: label -> (K,) numbers on the K spokes `axes_labels` (NaN = missing, drawn as a gap); one
+    closed polygon per label, radius 0 (or the smallest negative value) at the centre. With K < 3 the
+    polygon degenerates to a line; with K = 0 the figure holds only the title and a line saying so (a
+    report keeps its file list fixed)."""
+    plt = _pyplot()
+    labels = list(axes_labels)
+    k = len(labels)
+    if k == 0:
+        fig, ax = plt.subplots(figsize=(5.2, 1.6))
+        ax.axis("off")
+        ax.text(0.5, 0.5, "nothing to draw: no axis", ha="center", va="center", fontsize=9)
+        if title:
+            ax.set_title(title, fontsize=9)
+        _save_figure(fig, path, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        return
+    angles = np.linspace(0.0, 2.0 * np.pi, k, endpoint=False)
+    fig, ax = plt.subplots(figsize=(5.2, 4.4), subplot_kw={"projection": "polar"})
+    cycle = plt.get_cmap("tab10" if len(values) <= 10 else "tab20").colors
+    top, bottom = 0.0, 0.0
+    for i, (label, v) in enumerate(values.items()):
+        v = np.asarray(v, dtype=float).reshape(k)
+        colour = (colours or {}).get(label, cycle[i % len(cycle)])
+        closed_a, closed_v = np.append(angles, angles[0]), np.append(v, v[0])
+        ax.plot(closed_a, closed_v, color=colour, linewidth=1.3, label=label, marker="o", markersize=3)
+        if np.isfinite(v).all():
+            ax.fill(closed_a, closed_v, color=colour, alpha=0.08)
+        if np.isfinite(v).any():
+            top = max(top, float(np.nanmax(v)))
+            bottom = min(bottom, float(np.nanmin(v)))
+    ax.set_xticks(angles)
+    ax.set_xticklabels(labels, fontsize=7)
+    # a negative ratio (a negative fitness against a positive reference) moves the centre below 0
+    ax.set_ylim(bottom * 1.1, max(top * 1.1, 1e-9))
+    ax.tick_params(axis="y", labelsize=6)
+    if title:
+        ax.set_title(title, fontsize=9, pad=14)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.08, 1.05), borderaxespad=0)
+    _save_figure(fig, path, dpi=110, bbox_inches="tight")
+    plt.close(fig)

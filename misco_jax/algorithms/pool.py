@@ -36,6 +36,7 @@ def add_to_pool(pool: Pool, task: int, bodies: np.ndarray, fitness: np.ndarray, 
     if start + n > pool.capacity:
         raise ValueError(f"pool for task {task} is full ({pool.capacity}); raise the pool capacity")
     sl = slice(start, start + n)
+    pool = jax.tree.map(jnp.asarray, pool)  # a pool restored or copied to numpy still appends
     return pool.replace(
         bodies=pool.bodies.at[task, sl].set(jnp.asarray(np.asarray(bodies), jnp.int8)),
         fitness=pool.fitness.at[task, sl].set(jnp.asarray(fitness, jnp.float64)),

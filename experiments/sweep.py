@@ -1,0 +1,105 @@
+"""Many runs (algorithms x groups x seeds) on one or many devices, batched: `python -m experiments.sweep --help`.
+
+Every run gets the same run directory as `python -m experiments.run` would write (so the report reads
+both), under `--out`. The runs advance in lockstep, one generation at a time: the bodies every active run
+proposes for a task are concatenated into one population-PPO batch (runs that differ only in seed or
+algorithm share shapes, so their seeds are vmapped together), and that batch is split over every device
+with `jax.sharding` (mesh axis 'bodies'). Across hosts, start one process per host with --coordinator,
+--num-processes and --process-id (`jax.distributed.initialize`): the mesh then spans every host's devices,
+each process proposes the same bodies (every run is deterministic), trains its shard, and process 0
+writes the files. A killed sweep continues with --resume; runs that had finished are left as they are."""
+from __future__ import annotations
+
+import argparse
+import itertools
+import os
+import sys
+import time
+
+import misco_jax  # noqa: F401  (x64 and XLA flags before JAX starts)
+import jax
+
+from experiments.run import PRESETS, Run, RunError, build_config, print_summary, use_compilation_cache
+from misco_jax.algorithms import registry
+from misco_jax.algorithms.base import run_generation
+from misco_jax.algorithms.misco import GROUPS
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--algos", required=True, help="comma-separated: " + ", ".join(registry.ALGORITHMS))
+    p.add_argument("--groups", default="g1", help=f"comma-separated groups ({', '.join(GROUPS)}) or single tasks")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--preset", default="smoke", choices=sorted(PRESETS))
+    p.add_argument("--generations", type=int, default=None, help="override the preset's generations")
+    p.add_argument("--out", default=os.path.join("runs", "sweep"), help="folder holding one run directory per run")
+    p.add_argument("--resume", action="store_true", help="continue the sweep in --out")
+    p.add_argument("--devices", type=int, default=None,
+                   help="use the first N devices of this host (default: every device of every process)")
+    p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0, for a multi-host sweep")
+    p.add_argument("--num-processes", type=int, default=None)
+    p.add_argument("--process-id", type=int, default=None)
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def run_names(algos, groups, seeds):
+    return [(a, g, s, f"{a}-{g}-seed{s}") for a, g, s in itertools.product(algos, groups, seeds)]
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.coordinator is not None:
+        if args.num_processes is None or args.process_id is None:
+            parser.error("--coordinator needs --num-processes and --process-id")
+        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    algos = [a.strip() for a in args.algos.split(",") if a.strip()]
+    groups = [g.strip() for g in args.groups.split(",") if g.strip()]
+    bad = [a for a in algos if a not in registry.ALGORITHMS]
+    if bad or not algos:
+        parser.error(f"unknown algo(s) {bad or args.algos!r}; choose from {', '.join(registry.ALGORITHMS)}")
+    if len(set(args.seeds)) != len(args.seeds):
+        parser.error(f"seeds repeat: {args.seeds}")
+    primary = jax.process_index() == 0
+    use_compilation_cache()
+    runs = []
+    try:
+        for algo, group, seed, name in run_names(algos, groups, args.seeds):
+            config = build_config(algo, group, args.preset, args.generations)
+            out = os.path.join(args.out, name)
+            resume = args.resume and os.path.exists(os.path.join(out, "config.json"))
+            runs.append(Run(out, config, args.preset, seed, resume, write=primary))
+    except ValueError as e:
+        parser.error(str(e))
+    except RunError as e:
+        parser.error(f"{e} (a sweep continues with --resume)")
+    except RuntimeError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+    devices = jax.devices() if args.devices is None else jax.local_devices()[:args.devices]
+    if args.devices is not None and len(devices) < args.devices:
+        parser.error(f"--devices {args.devices}: only {len(devices)} local devices")
+    from misco_jax.sharding import body_mesh
+    mesh = body_mesh(devices) if len(devices) > 1 else None
+    log = (lambda m: print(m, file=sys.stderr)) if primary else (lambda m: None)
+    log(f"sweep: {len(runs)} runs on {len(devices)} device(s) ({devices[0].platform})")
+    t0 = time.perf_counter()
+    while True:
+        active = [r for r in runs if not r.done]
+        if not active:
+            break
+        results = run_generation([(r.algo, r.state) for r in active], mesh=mesh)
+        for run, (state, report) in zip(active, results):
+            log(run.record_generation(state, report))
+    for run in runs:
+        if primary and not os.path.exists(run.dir.file("plots", "kde.png")):
+            print_summary(run.finish(), time.perf_counter() - t0)
+    log(f"sweep done in {time.perf_counter() - t0:.0f} s: {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
