@@ -1,0 +1,178 @@
+"""The MorphVAE baseline: MISCO's EDA loop around the plain task-conditioned VAE of misco_jax.models.morphvae.
+
+The loop is MISCO's (misco-reference.md section 6.4: `MISCO_A.py` is almost line for line `MorphVAE.py`),
+mirrored from misco_jax.algorithms.misco:
+
+* multi-task: one model for all of `config.tasks`, conditioned on the task through its embedding;
+* propose: per task, batches of `pop_size` model samples until `pop_size` valid bodies, unique within the
+  generation, or `max_draws` (400) were drawn; EvoGym's sampler fills any shortfall (the published
+  script's final loop is unbounded);
+* keep: every evaluated body joins its task's pool;
+* update: n(g) = int((G-g-1)/(G-1) * (low - high) + high) Adam steps (50 -> 250; the formula of
+  MiscoConfig.vae_updates), Adam 1e-4, betas (0.95, 0.999), each on a fresh batch per task of
+  n = min(floor(0.5 |P|), 50) draws with replacement from softmax(1.5 f) over the whole pool (MISCO-B's
+  rule: `ab_select` without elites). Adam's state is reset before every step of generation 0, as the code
+  re-creates its optimiser there (`reset_adam_gen0=False` turns that off);
+* the exploration/exploitation re-balancing (sim_thr, explore_rate) is off as shipped and not built.
+
+Deviations: the task embedding takes `len(tasks)` inputs (the script hard-codes 3 and so breaks with its
+own 6-task list; the reference recommends the 3-task groups); the model is seeded from the run's key
+(the script never seeds torch in the main process)."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from misco_jax.algorithms import base
+from misco_jax.algorithms.base import Proposal, numpy_rng
+from misco_jax.algorithms.misco import GROUPS, MiscoConfig
+from misco_jax.algorithms.pool import Pool, ab_select, add_to_pool, empty_pool
+from misco_jax.algorithms.propose import propose
+from misco_jax.models import mecvae
+from misco_jax.models import morphvae as model
+
+NAME = "morphvae"
+
+# The tiny preset: a couple of model updates and few draws, so a generation takes seconds.
+PRESET_OVERRIDES = {"tiny": {"vae_updates_low": 2, "vae_updates_high": 4, "max_draws": 30}}
+
+
+@dataclasses.dataclass(frozen=True)
+class Config(base.LoopConfig):
+    """MorphVAE's loop settings; the defaults are the published script's (reference section 6.4)."""
+
+    tasks: tuple = GROUPS["g1"]
+    algo: str = NAME
+    vae_updates_low: int = 50
+    vae_updates_high: int = 250
+    max_batch: int = 50  # per task
+    tau: float = 1.5
+    max_draws: int = 400
+    reset_adam_gen0: bool = True
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.algo != NAME:
+            raise ValueError(f"algo must be {NAME!r} for this config, got {self.algo!r}")
+        for name in ("vae_updates_low", "vae_updates_high", "max_batch", "max_draws"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {v!r}")
+        if not self.tau > 0:
+            raise ValueError(f"tau must be > 0, got {self.tau!r}")
+        if not isinstance(self.reset_adam_gen0, bool):
+            raise ValueError(f"reset_adam_gen0 must be a bool, got {self.reset_adam_gen0!r}")
+
+    def model_config(self) -> model.MorphVAEConfig:
+        return model.MorphVAEConfig(num_tasks=len(self.tasks))
+
+    def vae_updates(self, generation: int) -> int:
+        # MISCO's schedule, borrowed rather than restated: it reads only generations and vae_updates_*.
+        return MiscoConfig.vae_updates(self, generation)
+
+
+@struct.dataclass
+class State:
+    params: dict  # MorphVAE parameters
+    opt_state: object
+    pool: Pool
+    key: jnp.ndarray
+    generation: jnp.ndarray  # () int32: generations completed
+
+
+class Programs:
+    """The compiled programs of one config: sampling, and the per-generation model update.
+
+    The task, key, pool contents, the number of updates and the Adam reset flag are data, so after the
+    first generation nothing recompiles; trace_counts records how often each was traced."""
+
+    def __init__(self, config: Config):
+        self.config = config
+        self.trace_counts = {"sample": 0, "update": 0}
+        model_cfg = config.model_config()
+        n_tasks, pop = len(config.tasks), config.pop_size
+        self.optimizer = mecvae.make_optimizer()
+        vae_step = model.make_update(model_cfg, self.optimizer)
+
+        def sample(params, key, task):
+            self.trace_counts["sample"] += 1
+            return model.sample_bodies(params, key, jnp.full((pop,), task, jnp.int32), model_cfg)
+
+        def select(key, pool: Pool):
+            keys = jax.random.split(key, n_tasks)
+            idx, mask = jax.vmap(lambda k, f, c: ab_select(
+                k, f, c, max_batch=config.max_batch, max_elites=0, elites=False, tau=config.tau,
+                paper_alpha=False))(keys, pool.fitness, pool.count)
+            bodies = jnp.take_along_axis(pool.bodies, idx[:, :, None, None], axis=1)
+            return bodies, mask
+
+        def update(params, opt_state, key, pool: Pool, n_updates, reset_adam):
+            self.trace_counts["update"] += 1
+            task_ids = jnp.repeat(jnp.arange(n_tasks, dtype=jnp.int32), config.max_batch)
+
+            def one(_, carry):
+                params, opt_state, key, total = carry
+                key, k_sel, k_loss = jax.random.split(key, 3)
+                bodies, mask = select(k_sel, pool)
+                fresh = self.optimizer.init(params)
+                opt_state = jax.tree.map(lambda f, o: jnp.where(reset_adam, f, o), fresh, opt_state)
+                params, opt_state, loss = vae_step(params, opt_state, k_loss,
+                                                   bodies.reshape((-1,) + bodies.shape[2:]), task_ids,
+                                                   mask.reshape(-1).astype(jnp.float32))
+                return params, opt_state, key, total + loss
+
+            params, opt_state, _, total = jax.lax.fori_loop(
+                0, n_updates, one, (params, opt_state, key, jnp.zeros((), jnp.float32)))
+            return params, opt_state, total / jnp.maximum(n_updates, 1)
+
+        self.init_params = jax.jit(lambda key: model.init_params(key, model_cfg))
+        self.sample = jax.jit(sample)
+        self.update = jax.jit(update)
+
+
+_PROGRAMS: dict = {}
+
+
+def programs_for(config: Config) -> Programs:
+    if config not in _PROGRAMS:
+        _PROGRAMS[config] = Programs(config)
+    return _PROGRAMS[config]
+
+
+class Algorithm(base.Algorithm):
+    """MorphVAE behind the common ask/tell contract (see base.py)."""
+
+    def init(self, key) -> State:
+        config, progs = self.config, programs_for(self.config)
+        key, k_model = jax.random.split(jnp.asarray(key))
+        params = progs.init_params(k_model)
+        return State(params=params, opt_state=progs.optimizer.init(params),
+                     pool=empty_pool(len(config.tasks), config.budget), key=key, generation=jnp.int32(0))
+
+    def ask(self, state: State):
+        config, progs = self.config, programs_for(self.config)
+        k_propose = jax.random.split(state.key, 3)[1]
+        proposals = {}
+        for t, task in enumerate(config.tasks):
+            k_task = jax.random.fold_in(k_propose, t)
+            bodies, stats = propose(lambda i: progs.sample(state.params, jax.random.fold_in(k_task, i), t),
+                                    config.pop_size, numpy_rng(k_task), max_draws=config.max_draws)
+            proposals[task] = Proposal(bodies, stats=stats)
+        return state, proposals
+
+    def tell(self, state: State, proposals: dict, fitness: dict):
+        config, progs = self.config, programs_for(self.config)
+        generation = int(state.generation)
+        key, _, k_update = jax.random.split(state.key, 3)
+        pool = state.pool
+        for t, task in enumerate(config.tasks):
+            pool = add_to_pool(pool, t, proposals[task].bodies, fitness[task], generation)
+        n_updates = config.vae_updates(generation)
+        reset = bool(config.reset_adam_gen0 and generation == 0)
+        params, opt_state, loss = progs.update(state.params, state.opt_state, k_update, pool, jnp.int32(n_updates),
+                                               jnp.asarray(reset))
+        new_state = State(params=params, opt_state=opt_state, pool=pool, key=key, generation=jnp.int32(generation + 1))
+        return new_state, {"model_updates": n_updates, "model_loss": float(loss)}
