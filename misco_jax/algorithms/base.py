@@ -172,8 +172,8 @@ def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *
     """Train one PPO controller per body (population PPO, every member seeded `ppo_seed`).
 
     The batch is padded (with copies of the first body, whose results are dropped) to a multiple of
-    `pad_multiple` and of the mesh's device count, so generations of varying size reuse compiled
-    programs and the body axis splits evenly. With a mesh (axis 'bodies'), the population is sharded
+    `pad_multiple` per device, so generations of varying size reuse compiled programs and the body axis
+    splits evenly. With a mesh (axis 'bodies'), the population is sharded
     over its devices; every member is independent, so results do not depend on the split."""
     import misco_jax
     from misco_jax.rl.controller import export_controller
@@ -182,10 +182,10 @@ def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *
     n = len(bodies)
     if n == 0:
         return Evaluation(np.zeros(0), np.zeros(0, bool), lambda i: {})
-    multiple = pad_multiple
-    if mesh is not None:
-        d = int(mesh.devices.size)
-        multiple = -(-multiple // d) * d
+    # Each device's share is a multiple of 8 members: XLA-CPU then vectorises the per-member float32
+    # network maths the same way at any batch size, so a body's result does not depend on how many others
+    # share its batch or device (measured bit-identical at 8, 16 and 32 members; at 2 it differs).
+    multiple = pad_multiple * (int(mesh.devices.size) if mesh is not None else 1)
     padded = np.concatenate([bodies, np.repeat(bodies[:1], bucket_size(n, multiple) - n, axis=0)])
     env = misco_jax.make(task)
     env_params = env.make_batch_params(list(padded))
@@ -194,7 +194,7 @@ def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *
     if mesh is not None:
         keys, body = shard_leading((keys, env_params.body), mesh)
         env_params = env_params.replace(body=body, terrain=replicate(env_params.terrain, mesh))
-    controllers, fitness, metrics = ppo_train(keys, env, env_params, ppo, progress=progress)
+    controllers, fitness, metrics = ppo_train(keys, env, env_params, ppo, progress=progress, mesh=mesh)
     fitness = to_host(fitness).astype(np.float64)[:n]
     overflow = to_host(metrics["contact_overflow"])[:n] > 0
 

@@ -271,10 +271,15 @@ def finish(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyperpar
 
 class PopulationTrainer:
     """The compiled programs for one (env, config): init, a block of updates, and finish, each vmapped
-    over the population. Bodies, keys and hyperparameters are arguments, so none of them recompiles."""
+    over the population. Bodies, keys and hyperparameters are arguments, so none of them recompiles.
 
-    def __init__(self, env: Env, config: PPOConfig):
-        self.env, self.config = env, config
+    With a mesh (axis 'bodies'), each program runs as a shard_map: every device trains its own slice of
+    the population with no communication. Plain sharding would not do: the evaluation's while loops end
+    when every member's episode has ended, which under GSPMD becomes an all-reduce per iteration, and on
+    XLA-CPU's host devices those collectives can deadlock when there are more devices than cores."""
+
+    def __init__(self, env: Env, config: PPOConfig, mesh=None):
+        self.env, self.config, self.mesh = env, config, mesh
         axes = Env.batch_axes()
         self.trace_counts = {"init": 0, "block": 0, "finish": 0}
 
@@ -293,6 +298,18 @@ class PopulationTrainer:
             return jax.vmap(lambda s, p, h, k: finish(s, env, p, h, k, config), in_axes=(0, axes, 0, 0))(
                 ls, env_params, hyper, eval_keys)
 
+        if mesh is not None:
+            from jax.sharding import PartitionSpec as P
+            split = P("bodies")
+            params_spec = jax.tree.map(lambda a: P() if a is None else split, axes, is_leaf=lambda a: a is None)
+
+            def local(f, in_specs):
+                return jax.shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=split, check_vma=False)
+
+            # init stays a plain program on one device: its orthogonal initialisation calls LAPACK's SVD,
+            # and LAPACK calls from several host devices at once deadlock XLA-CPU's shared thread pool.
+            block = local(block, (split, params_spec, split, split, P(), P()))
+            fin = local(fin, (split, params_spec, split, split))
         self.init = jax.jit(init)
         self.block = jax.jit(block, donate_argnums=0)
         self.finish = jax.jit(fin)
@@ -322,7 +339,12 @@ class PopulationTrainer:
         config = self.config
         init, block, finish = self._programs(keys, env_params, hyper)
         eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)  # fixed per member: EvoGym's eval env seed
-        ls = init(keys, env_params, hyper)
+        if self.mesh is None:
+            ls = init(keys, env_params, hyper)
+        else:  # initialise on one device (see the class docstring), then split the learners over the mesh
+            from misco_jax.sharding import shard_leading
+            local = jax.device_put(jax.tree.map(to_host, (keys, env_params, hyper)), jax.local_devices()[0])
+            ls = shard_leading(jax.tree.map(to_host, init(*local)), self.mesh)
         curves, eval_updates, eval_scores = [], [], []
         blocks = config.blocks()
         for i, (first, n, at_eval_point) in enumerate(blocks):
@@ -344,9 +366,9 @@ class PopulationTrainer:
 
 
 @functools.lru_cache(maxsize=16)
-def trainer_for(env: Env, config: PPOConfig) -> PopulationTrainer:
-    """Cached trainer per (env, config without hyperparameters): repeated calls reuse compiled programs."""
-    return PopulationTrainer(env, config)
+def trainer_for(env: Env, config: PPOConfig, mesh=None) -> PopulationTrainer:
+    """Cached trainer per (env, config without hyperparameters, mesh): repeated calls reuse compiled programs."""
+    return PopulationTrainer(env, config, mesh)
 
 
 def _population_params(env: Env, bodies) -> EnvParams:
@@ -370,7 +392,7 @@ def _member_keys(key, population: int):
 
 
 def train(key, env: Env, bodies, config: PPOConfig = PPOConfig(), *, hyper: PPOHyperparams | None = None,
-          progress=None):
+          progress=None, mesh=None):
     """Train one PPO controller per body, all at once. Returns (controllers, fitness, metrics).
 
     bodies: a list of material grids, or EnvParams from env.make_batch_params. key: one PRNG key (split
@@ -384,16 +406,19 @@ def train(key, env: Env, bodies, config: PPOConfig = PPOConfig(), *, hyper: PPOH
     approx_kl, clip_fraction, learning_rate), eval_updates (n,), eval_return (B, n) (NaN where fewer
     than two training episodes had ended), final_return (B,) (one deterministic episode of the saved
     controller), episodes (B,), contact_overflow (B,) and env_steps."""
-    trainer, args = prepare(key, env, bodies, config, hyper)
+    trainer, args = prepare(key, env, bodies, config, hyper, mesh=mesh)
     result = trainer.run(*args, progress=progress)
     return result.controllers, result.fitness, result.metrics
 
 
-def prepare(key, env: Env, bodies, config: PPOConfig = PPOConfig(), hyper: PPOHyperparams | None = None):
+def prepare(key, env: Env, bodies, config: PPOConfig = PPOConfig(), hyper: PPOHyperparams | None = None, *,
+            mesh=None):
     """Validate train()'s inputs: (trainer, (keys, env_params, hyper)) ready for trainer.run / .compile."""
     env_params = _population_params(env, bodies)
     population = int(env_params.body.point_mask.shape[0])
     keys = _member_keys(key, population)
     hyper = (config.hyper if hyper is None else hyper).validate().as_arrays(population)
     static = dataclasses.replace(config, hyper=PPOHyperparams())
-    return trainer_for(env, static), (keys, env_params, hyper)
+    if mesh is not None and population % mesh.devices.size:
+        raise ValueError(f"a population of {population} does not split over {mesh.devices.size} devices; pad it")
+    return trainer_for(env, static, mesh), (keys, env_params, hyper)

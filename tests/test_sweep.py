@@ -1,0 +1,86 @@
+"""Sweeps: runs batched per task, and a 4-device sharded sweep equal to the single-device one."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _sweep(out, devices, cache, extra=()):
+    env = dict(os.environ, MISCO_JAX_CACHE=str(cache), XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    args = [sys.executable, "-m", "experiments.sweep", "--algos", "misco-a,ga", "--groups", "Walker-v0", "--seeds",
+            "0", "1", "--preset", "tiny", "--out", str(out), "--devices", str(devices), "--no-progress", *extra]
+    proc = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stderr
+
+
+def _evaluations(path):
+    with open(path / "evaluations.jsonl") as fh:
+        return [(r["task"], r["generation"], r["body"], r["fitness"]) for r in map(json.loads, fh)]
+
+
+RUNS = [f"{a}-Walker-v0-seed{s}" for a in ("misco-a", "ga") for s in (0, 1)]
+
+
+@pytest.fixture(scope="module")
+def sweeps(tmp_path_factory):
+    base = tmp_path_factory.mktemp("sweep")
+    one, four = base / "one", base / "four"
+    log_one = _sweep(one, 1, base / "cache")
+    log_four = _sweep(four, 4, base / "cache")
+    return one, four, log_one, log_four
+
+
+def test_sharded_sweep_equals_single_device(sweeps):
+    one, four, log_one, log_four = sweeps
+    assert "on 1 device(s)" in log_one and "on 4 device(s)" in log_four
+    for name in RUNS:
+        a, b = _evaluations(one / name), _evaluations(four / name)
+        assert len(a) == 6 and a == b, name  # bit-identical fitness, hence identical later generations
+        for f in ("config.json", "pool.npz", "plots/kde.png", "best/Walker-v0.npz"):
+            assert (four / name / f).exists(), (name, f)
+
+
+def test_sweep_resume_of_a_finished_sweep_changes_nothing(sweeps, tmp_path):
+    one = sweeps[0]
+    before = {n: (one / n / "evaluations.jsonl").read_bytes() for n in RUNS}
+    log = _sweep(one, 1, tmp_path / "cache", extra=("--resume",))
+    assert "sweep done" in log and "generation" not in log
+    assert {n: (one / n / "evaluations.jsonl").read_bytes() for n in RUNS} == before
+
+
+def test_sweep_refuses_an_existing_sweep_without_resume(sweeps):
+    env = dict(os.environ)
+    proc = subprocess.run([sys.executable, "-m", "experiments.sweep", "--algos", "misco-a,ga", "--groups", "Walker-v0",
+                           "--seeds", "0", "1", "--preset", "tiny", "--out", str(sweeps[0])], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 2 and "already holds a run" in proc.stderr
+
+
+def test_every_algorithm_runs_end_to_end_and_the_report_reads_them(tmp_path):
+    """One tiny sweep over every --algo (MISCO, its ablations, the five baselines), then the report."""
+    from misco_jax.algorithms.registry import ALGORITHMS
+    out = tmp_path / "all"
+    env = dict(os.environ, MISCO_JAX_CACHE=str(tmp_path / "cache"))
+    proc = subprocess.run([sys.executable, "-m", "experiments.sweep", "--algos", ",".join(ALGORITHMS), "--groups",
+                           "Walker-v0", "--seeds", "0", "--preset", "tiny", "--out", str(out), "--no-progress"],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for algo in ALGORITHMS:
+        run = out / f"{algo}-Walker-v0-seed0"
+        rows = _evaluations(run)
+        assert len(rows) == 6, algo  # the budget: 3 bodies x 2 generations
+        for f in ("config.json", "pool.npz", "plots/best_fitness.png", "best/Walker-v0.png"):
+            assert (run / f).exists(), (algo, f)
+    report = tmp_path / "report"
+    proc = subprocess.run([sys.executable, "-m", "experiments.report", str(out), "--out", str(report)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for name in ("best_fitness", "average_fitness", "mds", "ablation", "acr"):
+        assert (report / f"{name}.md").stat().st_size > 0 and (report / f"{name}.csv").stat().st_size > 0
+    for fig in ("best_fitness_Walker-v0", "cfta_Walker-v0", "kde_Walker-v0", "radar_best", "radar_average"):
+        assert (report / "figures" / f"{fig}.png").stat().st_size > 0
