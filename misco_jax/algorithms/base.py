@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from misco_jax.rl.config import PPOConfig
-from misco_jax.sharding import replicate, shard_leading, to_host
+from misco_jax.sharding import to_host
 
 
 @dataclasses.dataclass(frozen=True)
@@ -191,9 +191,6 @@ def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *
     env_params = env.make_batch_params(list(padded))
     keys = jnp.stack([jax.random.PRNGKey(ppo_seed)] * len(padded))
     host_params = env_params
-    if mesh is not None:
-        keys, body = shard_leading((keys, env_params.body), mesh)
-        env_params = env_params.replace(body=body, terrain=replicate(env_params.terrain, mesh))
     controllers, fitness, metrics = ppo_train(keys, env, env_params, ppo, progress=progress, mesh=mesh)
     fitness = to_host(fitness).astype(np.float64)[:n]
     overflow = to_host(metrics["contact_overflow"])[:n] > 0

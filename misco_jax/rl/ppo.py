@@ -33,7 +33,6 @@ from misco_jax.envs.env import ACTION_HIGH, ACTION_LOW, Env, EnvParams, EnvState
 from misco_jax.rl import networks as nets
 from misco_jax.rl.config import PPOConfig, PPOHyperparams, lr_at
 from misco_jax.rl.normalize import RunningMeanStd, init_rms, normalize, scale_reward, update_rms
-from misco_jax.sharding import to_host
 
 NO_EVAL, PERIODIC_EVAL, FORCED_EVAL = 0, 1, 2
 METRICS = ("train_return", "train_episodes", "policy_loss", "value_loss", "entropy", "approx_kl",
@@ -273,10 +272,8 @@ class PopulationTrainer:
     """The compiled programs for one (env, config): init, a block of updates, and finish, each vmapped
     over the population. Bodies, keys and hyperparameters are arguments, so none of them recompiles.
 
-    With a mesh (axis 'bodies'), each program runs as a shard_map: every device trains its own slice of
-    the population with no communication. Plain sharding would not do: the evaluation's while loops end
-    when every member's episode has ended, which under GSPMD becomes an all-reduce per iteration, and on
-    XLA-CPU's host devices those collectives can deadlock when there are more devices than cores."""
+    With a mesh (axis 'bodies'), the population is split over its devices after initialisation, each
+    device training its own slice with the same programs (see _split)."""
 
     def __init__(self, env: Env, config: PPOConfig, mesh=None):
         self.env, self.config, self.mesh = env, config, mesh
@@ -298,18 +295,6 @@ class PopulationTrainer:
             return jax.vmap(lambda s, p, h, k: finish(s, env, p, h, k, config), in_axes=(0, axes, 0, 0))(
                 ls, env_params, hyper, eval_keys)
 
-        if mesh is not None:
-            from jax.sharding import PartitionSpec as P
-            split = P("bodies")
-            params_spec = jax.tree.map(lambda a: P() if a is None else split, axes, is_leaf=lambda a: a is None)
-
-            def local(f, in_specs):
-                return jax.shard_map(f, mesh=mesh, in_specs=in_specs, out_specs=split, check_vma=False)
-
-            # init stays a plain program on one device: its orthogonal initialisation calls LAPACK's SVD,
-            # and LAPACK calls from several host devices at once deadlock XLA-CPU's shared thread pool.
-            block = local(block, (split, params_spec, split, split, P(), P()))
-            fin = local(fin, (split, params_spec, split, split))
         self.init = jax.jit(init)
         self.block = jax.jit(block, donate_argnums=0)
         self.finish = jax.jit(fin)
@@ -339,30 +324,68 @@ class PopulationTrainer:
         config = self.config
         init, block, finish = self._programs(keys, env_params, hyper)
         eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)  # fixed per member: EvoGym's eval env seed
-        if self.mesh is None:
-            ls = init(keys, env_params, hyper)
-        else:  # initialise on one device (see the class docstring), then split the learners over the mesh
-            from misco_jax.sharding import shard_leading
-            local = jax.device_put(jax.tree.map(to_host, (keys, env_params, hyper)), jax.local_devices()[0])
-            ls = shard_leading(jax.tree.map(to_host, init(*local)), self.mesh)
+        ls = init(keys, env_params, hyper)
+        groups = [(ls, env_params, hyper, eval_keys)]
+        if self.mesh is not None:
+            groups = self._split(groups[0])
         curves, eval_updates, eval_scores = [], [], []
         blocks = config.blocks()
         for i, (first, n, at_eval_point) in enumerate(blocks):
             mode = FORCED_EVAL if i == len(blocks) - 1 else (PERIODIC_EVAL if at_eval_point else NO_EVAL)
-            ls, metrics, score = block(ls, env_params, hyper, eval_keys, jnp.int32(n), jnp.int32(mode))
-            curves.append(jax.tree.map(lambda m: to_host(m)[:, :n], metrics))
+            outs = [block(g[0], *g[1:], jnp.int32(n), jnp.int32(mode)) for g in groups]  # async: devices overlap
+            groups = [(o[0],) + g[1:] for o, g in zip(outs, groups)]
+            curves.append(self._gather([jax.tree.map(lambda m: np.asarray(m)[:, :n], o[1]) for o in outs]))
             if mode != NO_EVAL:
                 eval_updates.append(first + n - 1)
-                eval_scores.append(to_host(score))
+                eval_scores.append(self._gather([np.asarray(o[2]) for o in outs]))
             if progress is not None:
-                progress(n, ls)
-        controllers, fitness, final_return = finish(ls, env_params, hyper, eval_keys)
+                progress(n, groups[0][0])
+        finished = [finish(*g) for g in groups]
+        controllers, fitness, final_return = self._gather([jax.tree.map(np.asarray, f) for f in finished])
+        ls_parts = [jax.tree.map(np.asarray, (g[0].episodes_done, g[0].contact_overflow)) for g in groups]
+        episodes, overflow = self._gather(ls_parts)
         metrics = {k: np.concatenate([c[k] for c in curves], axis=1) for k in METRICS}
-        metrics.update(final_return=to_host(final_return), eval_updates=np.asarray(eval_updates),
-                       eval_return=np.stack(eval_scores, axis=1), episodes=to_host(ls.episodes_done),
-                       contact_overflow=to_host(ls.contact_overflow),
+        metrics.update(final_return=final_return, eval_updates=np.asarray(eval_updates),
+                       eval_return=np.stack(eval_scores, axis=1), episodes=episodes, contact_overflow=overflow,
                        env_steps=config.env_steps * int(keys.shape[0]))
-        return TrainResult(controllers=controllers, fitness=to_host(fitness), metrics=metrics)
+        return TrainResult(controllers=controllers, fitness=fitness, metrics=metrics)
+
+    def _split(self, group):
+        """The population cut into one equal slice per mesh device, each slice committed to its device.
+
+        Each device then runs the same single-device programs as an unsplit run, on its slice, and
+        async dispatch overlaps them. A body's result equals the unsplit run's bit for bit as long as
+        every slice is a multiple of 8 members (XLA-CPU then vectorises the per-member float32 maths
+        alike at any batch size). Not shard_map: its partitioned programs compile differently and
+        drift at float32 rounding, and GSPMD turns the evaluation's while loops into per-iteration
+        all-reduces that deadlock XLA-CPU's host devices. Initialisation (LAPACK's SVD, which also
+        deadlocks when several host devices call it at once) runs before the split, on one device.
+        With jax.distributed, a process runs only the slices of its own devices."""
+        devices = list(self.mesh.devices.flat)
+        ls, env_params, hyper, eval_keys = group
+        n = int(eval_keys.shape[0])
+        if n % len(devices):
+            raise ValueError(f"a population of {n} does not split over {len(devices)} devices; pad it")
+        m = n // len(devices)
+        per_member = jax.tree.map(np.asarray, (ls, env_params.body, hyper, eval_keys))
+        terrain = jax.tree.map(np.asarray, env_params.terrain)
+        groups = []
+        for i, device in enumerate(devices):
+            if device.process_index != jax.process_index():
+                continue
+            ls_i, body_i, hyper_i, keys_i = jax.tree.map(lambda x: x[i * m:(i + 1) * m], per_member)
+            placed = jax.device_put((ls_i, env_params.replace(body=body_i, terrain=terrain), hyper_i, keys_i), device)
+            groups.append(placed)
+        return groups
+
+    @staticmethod
+    def _gather(parts):
+        """Concatenate per-device results along the member axis (all processes' parts, in device order)."""
+        joined = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
+        if jax.process_count() > 1:
+            from jax.experimental import multihost_utils
+            joined = jax.tree.map(np.asarray, multihost_utils.process_allgather(joined, tiled=True))
+        return joined
 
 
 @functools.lru_cache(maxsize=16)
