@@ -3,8 +3,9 @@
 Every run gets the same run directory as `python -m experiments.run` would write (so the report reads
 both), under `--out`. The runs advance in lockstep, one generation at a time: the bodies every active run
 proposes for a task are concatenated into one population-PPO batch (runs that differ only in seed or
-algorithm share shapes, so their seeds are vmapped together), and that batch is split over every device
-with `jax.sharding` (mesh axis 'bodies'). Across hosts, start one process per host with --coordinator,
+algorithm share shapes, so their seeds are vmapped together), and that batch is split into one slice per
+device of a `jax.sharding.Mesh` (axis 'bodies'), each device training its slice; the result is bit-identical
+to a single-device run (tested with 4 host devices). Across hosts, start one process per host with --coordinator,
 --num-processes and --process-id (`jax.distributed.initialize`): the mesh then spans every host's devices,
 each process proposes the same bodies (every run is deterministic), trains its shard, and process 0
 writes the files. A killed sweep continues with --resume; runs that had finished are left as they are."""

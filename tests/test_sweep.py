@@ -11,7 +11,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 def _sweep(out, devices, cache, extra=()):
     env = dict(os.environ, MISCO_JAX_CACHE=str(cache), XLA_FLAGS="--xla_force_host_platform_device_count=4")
-    args = [sys.executable, "-m", "experiments.sweep", "--algos", "ga", "--groups", "Walker-v0", "--seeds",
+    args = [sys.executable, "-m", "experiments.sweep", "--algos", "misco-a", "--groups", "Walker-v0", "--seeds",
             "0", "1", "--preset", "tiny", "--out", str(out), "--devices", str(devices), "--no-progress", *extra]
     proc = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -23,7 +23,7 @@ def _evaluations(path):
         return [(r["task"], r["generation"], r["body"], r["fitness"]) for r in map(json.loads, fh)]
 
 
-RUNS = [f"ga-Walker-v0-seed{s}" for s in (0, 1)]  # GA: a different number of bodies every generation
+RUNS = [f"misco-a-Walker-v0-seed{s}" for s in (0, 1)]  # generation 1 depends on generation 0's fitness
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +55,7 @@ def test_sweep_resume_of_a_finished_sweep_changes_nothing(sweeps, tmp_path):
 
 def test_sweep_refuses_an_existing_sweep_without_resume(sweeps):
     env = dict(os.environ)
-    proc = subprocess.run([sys.executable, "-m", "experiments.sweep", "--algos", "ga", "--groups", "Walker-v0",
+    proc = subprocess.run([sys.executable, "-m", "experiments.sweep", "--algos", "misco-a", "--groups", "Walker-v0",
                            "--seeds", "0", "1", "--preset", "tiny", "--out", str(sweeps[0])], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 2 and "already holds a run" in proc.stderr

@@ -206,14 +206,17 @@ def init(key, config: MiscoConfig) -> MiscoState:
                       key=key, generation=jnp.int32(0))
 
 
-class MiscoAlgorithm(Algorithm):
-    """MISCO-A/B and their ablations behind the common ask/tell contract (see base.py)."""
+class ModelEDA(Algorithm):
+    """The EDA skeleton MISCO and MorphVAE share: propose from the model per task (bounded, with the random
+    fallback), keep every evaluated body, then `vae_updates(generation)` model updates. Subclasses give
+    `programs()`, an object with `sample(params, key, task)` and `update(params, opt_state, key, pool,
+    n_updates, reset_adam)`, and `init`."""
 
-    def init(self, key) -> MiscoState:
-        return init(key, self.config)
+    def programs(self):
+        raise NotImplementedError
 
-    def ask(self, state: MiscoState):
-        config, progs = self.config, programs_for(self.config)
+    def ask(self, state):
+        config, progs = self.config, self.programs()
         k_propose = jax.random.split(state.key, 3)[1]
         proposals = {}
         for t, task in enumerate(config.tasks):
@@ -223,8 +226,8 @@ class MiscoAlgorithm(Algorithm):
             proposals[task] = Proposal(bodies, stats=stats)
         return state, proposals
 
-    def tell(self, state: MiscoState, proposals: dict, fitness: dict):
-        config, progs = self.config, programs_for(self.config)
+    def tell(self, state, proposals: dict, fitness: dict):
+        config, progs = self.config, self.programs()
         generation = int(state.generation)
         key, _, k_update = jax.random.split(state.key, 3)
         pool = state.pool
@@ -234,9 +237,19 @@ class MiscoAlgorithm(Algorithm):
         reset = bool(config.reset_adam_gen0 and generation == 0)
         params, opt_state, loss = progs.update(state.params, state.opt_state, k_update, pool, jnp.int32(n_updates),
                                                jnp.asarray(reset))
-        new_state = MiscoState(params=params, opt_state=opt_state, pool=pool, key=key,
-                               generation=jnp.int32(generation + 1))
+        new_state = state.replace(params=params, opt_state=opt_state, pool=pool, key=key,
+                                  generation=jnp.int32(generation + 1))
         return new_state, {"model_updates": n_updates, "model_loss": float(loss)}
+
+
+class MiscoAlgorithm(ModelEDA):
+    """MISCO-A/B and their ablations behind the common ask/tell contract (see base.py)."""
+
+    def programs(self):
+        return programs_for(self.config)
+
+    def init(self, key) -> MiscoState:
+        return init(key, self.config)
 
 
 def step(state: MiscoState, config: MiscoConfig, evaluate=ppo_evaluate, progress=None):

@@ -28,7 +28,7 @@ from flax import struct
 
 from misco_jax.algorithms import base
 from misco_jax.algorithms.base import Proposal, numpy_rng
-from misco_jax.algorithms.misco import GROUPS, MiscoConfig
+from misco_jax.algorithms.misco import GROUPS, MiscoConfig, ModelEDA
 from misco_jax.algorithms.pool import Pool, ab_select, add_to_pool, empty_pool
 from misco_jax.algorithms.propose import propose
 from misco_jax.models import mecvae
@@ -142,7 +142,7 @@ def programs_for(config: Config) -> Programs:
     return _PROGRAMS[config]
 
 
-class Algorithm(base.Algorithm):
+class Algorithm(ModelEDA):
     """MorphVAE behind the common ask/tell contract (see base.py)."""
 
     def init(self, key) -> State:
@@ -152,27 +152,5 @@ class Algorithm(base.Algorithm):
         return State(params=params, opt_state=progs.optimizer.init(params),
                      pool=empty_pool(len(config.tasks), config.budget), key=key, generation=jnp.int32(0))
 
-    def ask(self, state: State):
-        config, progs = self.config, programs_for(self.config)
-        k_propose = jax.random.split(state.key, 3)[1]
-        proposals = {}
-        for t, task in enumerate(config.tasks):
-            k_task = jax.random.fold_in(k_propose, t)
-            bodies, stats = propose(lambda i: progs.sample(state.params, jax.random.fold_in(k_task, i), t),
-                                    config.pop_size, numpy_rng(k_task), max_draws=config.max_draws)
-            proposals[task] = Proposal(bodies, stats=stats)
-        return state, proposals
-
-    def tell(self, state: State, proposals: dict, fitness: dict):
-        config, progs = self.config, programs_for(self.config)
-        generation = int(state.generation)
-        key, _, k_update = jax.random.split(state.key, 3)
-        pool = state.pool
-        for t, task in enumerate(config.tasks):
-            pool = add_to_pool(pool, t, proposals[task].bodies, fitness[task], generation)
-        n_updates = config.vae_updates(generation)
-        reset = bool(config.reset_adam_gen0 and generation == 0)
-        params, opt_state, loss = progs.update(state.params, state.opt_state, k_update, pool, jnp.int32(n_updates),
-                                               jnp.asarray(reset))
-        new_state = State(params=params, opt_state=opt_state, pool=pool, key=key, generation=jnp.int32(generation + 1))
-        return new_state, {"model_updates": n_updates, "model_loss": float(loss)}
+    def programs(self):
+        return programs_for(self.config)
