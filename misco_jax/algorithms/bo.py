@@ -44,6 +44,7 @@ in one vectorised pass; the GP, the Thompson draw and the EI ascent run in one j
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -284,13 +285,8 @@ class BOPrograms:
         self.propose = jax.jit(propose)
 
 
-_PROGRAMS: dict = {}
-
-
-def programs_for(config: Config) -> BOPrograms:
-    if config not in _PROGRAMS:
-        _PROGRAMS[config] = BOPrograms(config)
-    return _PROGRAMS[config]
+# One set of compiled programs per config (configs are frozen, hence hashable).
+programs_for = functools.cache(BOPrograms)
 
 
 # ------------------------------------------------------------------------------------------- algorithm

@@ -20,6 +20,7 @@ checkpoints as one object and a resumed run continues exactly. Behaviour follows
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -185,13 +186,8 @@ def _update_umda(probs, key, pool: Pool, select, config: MiscoConfig):
     return jax.vmap(one)(pool.bodies, pool.fitness, last)
 
 
-_PROGRAMS: dict = {}
-
-
-def programs_for(config: MiscoConfig) -> MiscoPrograms:
-    if config not in _PROGRAMS:
-        _PROGRAMS[config] = MiscoPrograms(config)
-    return _PROGRAMS[config]
+# One set of compiled programs per config (configs are frozen, hence hashable).
+programs_for = functools.cache(MiscoPrograms)
 
 
 def init(key, config: MiscoConfig) -> MiscoState:

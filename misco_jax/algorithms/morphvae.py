@@ -21,6 +21,7 @@ own 6-task list; the reference recommends the 3-task groups); the model is seede
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -133,13 +134,8 @@ class Programs:
         self.update = jax.jit(update)
 
 
-_PROGRAMS: dict = {}
-
-
-def programs_for(config: Config) -> Programs:
-    if config not in _PROGRAMS:
-        _PROGRAMS[config] = Programs(config)
-    return _PROGRAMS[config]
+# One set of compiled programs per config (configs are frozen, hence hashable).
+programs_for = functools.cache(Programs)
 
 
 class Algorithm(ModelEDA):

@@ -38,6 +38,7 @@ A trained generator can collapse onto the elite designs, which are already evalu
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import jax
@@ -179,13 +180,8 @@ class Programs:
         self.update = jax.jit(update)
 
 
-_PROGRAMS: dict = {}
-
-
-def programs_for(config: Config) -> Programs:
-    if config not in _PROGRAMS:
-        _PROGRAMS[config] = Programs(config)
-    return _PROGRAMS[config]
+# One set of compiled programs per config (configs are frozen, hence hashable).
+programs_for = functools.cache(Programs)
 
 
 # ------------------------------------------------------------------------------------------- the GA step
