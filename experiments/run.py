@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import os
 import sys
@@ -19,7 +20,7 @@ from misco_jax.algorithms.misco import GROUPS
 from misco_jax.envs.tasks import TASKS
 from misco_jax.io import atomic_write_bytes, atomic_write_json
 from misco_jax.rl.config import PPOConfig
-from misco_jax.rl.controller import LoadedController, load_controller, save_controller
+from misco_jax.rl.controller import LoadedController, actor_action, load_controller, save_controller
 
 PRESETS = {
     "paper": dict(pop_size=25, generations=40, ppo=PPOConfig()),
@@ -166,27 +167,43 @@ def write_pool(run: RunDir, state, tasks) -> None:
 
 
 # ------------------------------------------------------------------------------------------- artefacts
-def rollout_frames(task: str, controller: LoadedController, every: int = 4):
-    """A deterministic episode of the controller in misco-jax: positions every `every` steps."""
+@functools.cache
+def _episode_program(task: str):
+    """One compiled deterministic episode of a padded actor in `task`: every step's positions and flags.
+
+    Shared by every body and controller of the task (they are data), so one compile per task."""
     env = misco_jax.make(task)
+
+    def episode(key, params, actor):
+        obs, state = env.reset(key, params)
+
+        def step(carry, _):
+            obs, state = carry
+            obs, state, reward, terminated, _ = env.step_no_reset(state, actor_action(actor, obs), params)
+            return (obs, state), (state.sim.pos, reward, terminated)
+
+        _, (pos, reward, terminated) = jax.lax.scan(step, (obs, state), None, length=env.max_steps)
+        return state.sim.pos, pos, reward, terminated
+
+    return env, jax.jit(episode)
+
+
+def rollout_frames(task: str, controller: LoadedController, every: int = 4):
+    """A deterministic episode of the controller in misco-jax: positions every `every` steps, up to the
+    termination (one compiled scan; the in-graph float32 actor may round differently from the numpy one,
+    which matters to a picture no more than to EvoGym's own renderer)."""
+    env, episode = _episode_program(task)
     params = env.make_params(controller.body)
-    mask = np.asarray(env.obs_mask(params))
-    obs, state = env.reset(jax.random.PRNGKey(2), params)
-    step_fn = jax.jit(env.step_no_reset)
-    frames = [np.asarray(state.sim.pos)]
-    total = 0.0
-    for t in range(env.max_steps):
-        action = env.pad_action(controller(np.asarray(obs)[mask]), params)
-        obs, state, reward, terminated, _ = step_fn(state, action, params)
-        total += float(reward)
-        if t % every == every - 1 or bool(terminated):
-            frames.append(np.asarray(state.sim.pos))
-        if bool(terminated):
-            break
+    actor = controller.padded_actor(env.obs_mask(params), env.action_size)
+    start, pos, reward, terminated = jax.device_get(episode(jax.random.PRNGKey(2), params, actor))
+    ended = np.flatnonzero(terminated)
+    length = int(ended[0]) + 1 if ended.size else env.max_steps
+    keep = [t for t in range(length) if t % every == every - 1 or t == length - 1]
+    frames = np.concatenate([np.asarray(start)[None], np.asarray(pos)[keep]])
     cells = np.asarray(params.body.cell_points)  # robot cells first, movable objects after the capacity
     robot_cells = cells[:int(np.count_nonzero(controller.body))]
     t_polys = np.asarray(env.terrain.points[0])[np.asarray(env.terrain.cell_points)]
-    return np.stack(frames), robot_cells, cells[env.capacity.cells:], t_polys, total
+    return frames, robot_cells, cells[env.capacity.cells:], t_polys, float(np.sum(reward[:length]))
 
 
 def write_artefacts(run: RunDir, config, rows: list[dict]) -> list[dict]:

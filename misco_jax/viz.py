@@ -1,4 +1,4 @@
-"""Pictures for run directories: body images, controller animations and fitness plots (matplotlib)."""
+"""Pictures for run directories: body images and fitness plots (matplotlib), controller animations (Pillow)."""
 from __future__ import annotations
 
 import io
@@ -50,53 +50,53 @@ def robot_cell_materials(body) -> np.ndarray:
 
 
 def save_rollout_gif(frames: np.ndarray, body, robot_cells: np.ndarray, other_cells: np.ndarray,
-                     terrain_polys: np.ndarray, path, fps: int = 20, title: str | None = None) -> None:
-    """Animate point positions.
+                     terrain_polys: np.ndarray, path, fps: int = 20, title: str | None = None,
+                     pixels_per_unit: float = 100.0) -> None:
+    """Animate point positions, drawn straight with Pillow (matplotlib's animation writer takes ~10 s for
+    one episode; this takes well under one).
 
     frames (T, P, 2) mobile point positions; robot_cells (Cr, 4) point ids of the robot's cells in
-    EvoGym order; other_cells (Co, 4) ids of movable objects' cells; terrain_polys (Ct, 4, 2) fixed."""
-    plt = _pyplot()
-    from matplotlib.animation import FuncAnimation, PillowWriter
-    from matplotlib.collections import PolyCollection
+    EvoGym order; other_cells (Co, 4) ids of movable objects' cells; terrain_polys (Ct, 4, 2) fixed.
+    The view follows the robot's centre: 3.2 x 1.6 sim units, 0.6 below and 1.0 above it."""
+    from PIL import Image, ImageDraw
 
-    colours = [MATERIAL_COLOURS[m] for m in robot_cell_materials(body)]
-    fig, ax = plt.subplots(figsize=(5, 2.6))
-    ax.set_aspect("equal")
-    ax.axis("off")
-    if len(terrain_polys):
-        ax.add_collection(PolyCollection(terrain_polys, facecolors=TERRAIN_COLOUR, edgecolors="none"))
-    robot = PolyCollection(frames[0][robot_cells], facecolors=colours, edgecolors="#333333", linewidths=0.3)
-    ax.add_collection(robot)
-    other = PolyCollection(frames[0][other_cells] if len(other_cells) else np.zeros((0, 4, 2)),
-                           facecolors="#8c6d31", edgecolors="#333333", linewidths=0.3)
-    ax.add_collection(other)
-    if title:
-        ax.set_title(title, fontsize=8)
+    # one fixed palette, drawn in directly (quantising RGB frames would cost more than drawing them)
+    palette = ["#ffffff", "#000000", "#333333", TERRAIN_COLOUR, "#8c6d31", *MATERIAL_COLOURS]
+    white, black, outline, terrain, box = range(5)
+    colours = [5 + int(m) for m in robot_cell_materials(body)]
+    flat = [int(c[i:i + 2], 16) for c in palette for i in (1, 3, 5)]
+    half_w, below, above = 1.6, 0.6, 1.0
+    width, height = int(2 * half_w * pixels_per_unit), int((below + above) * pixels_per_unit)
+    top = 14 if title else 0
+    terrain_polys = np.asarray(terrain_polys, dtype=np.float64).reshape(-1, 4, 2)
+    images = []
+    for pos in np.asarray(frames, dtype=np.float64):
+        robot = pos[robot_cells]
+        centre = robot.reshape(-1, 2).mean(axis=0)
+        origin = np.array([centre[0] - half_w, centre[1] + above])
 
-    def view(t):
-        centre = frames[t][robot_cells].reshape(-1, 2).mean(axis=0)
-        ax.set_xlim(centre[0] - 1.6, centre[0] + 1.6)
-        ax.set_ylim(centre[1] - 0.6, centre[1] + 1.0)
+        def to_pixels(poly):
+            xy = (poly - origin) * np.array([pixels_per_unit, -pixels_per_unit]) + np.array([0.0, top])
+            return [tuple(p) for p in xy]
 
-    def draw(t):
-        robot.set_verts(frames[t][robot_cells])
-        if len(other_cells):
-            other.set_verts(frames[t][other_cells])
-        view(t)
-        return robot, other
-
-    view(0)
-    anim = FuncAnimation(fig, draw, frames=len(frames), blit=False)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    tmp = os.path.join(folder, f".tmp-{os.getpid()}-{os.path.basename(path)}")
-    try:
-        anim.save(tmp, writer=PillowWriter(fps=fps), dpi=60)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        plt.close(fig)
+        img = Image.new("P", (width, height + top), white)
+        img.putpalette(flat)
+        draw = ImageDraw.Draw(img)
+        if len(terrain_polys):
+            near = np.abs(terrain_polys[:, :, 0].mean(axis=1) - centre[0]) < half_w + 0.2
+            for poly in terrain_polys[near]:
+                draw.polygon(to_pixels(poly), fill=terrain)
+        for poly, colour in zip(robot, colours):
+            draw.polygon(to_pixels(poly), fill=colour, outline=outline)
+        for poly in (pos[other_cells] if len(other_cells) else ()):
+            draw.polygon(to_pixels(poly), fill=box, outline=outline)
+        if title:
+            draw.rectangle([0, 0, width, top - 1], fill=white)
+            draw.text((4, 1), title, fill=black)
+        images.append(img)
+    buf = io.BytesIO()
+    images[0].save(buf, format="GIF", save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def plot_curves(curves: dict, path, ylabel: str, xlabel: str = "evaluations", title: str | None = None) -> None:

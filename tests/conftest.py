@@ -1,6 +1,8 @@
 """Test configuration: a persistent compilation cache so each program compiles once across runs."""
 import os
 
+import pytest
+
 import misco_jax  # noqa: F401  (sets x64 and the XLA CPU flags before JAX starts)
 import jax
 
@@ -9,3 +11,11 @@ jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
+
+
+@pytest.fixture(scope="session")
+def cli_env():
+    """Environment for tests that start `python -m experiments...`: the same persistent cache as this
+    process, so a program one test's subprocess compiled is reused by the next (JAX keys the cache on the
+    program, the XLA flags and the devices, so differently configured runs never share an entry)."""
+    return dict(os.environ, MISCO_JAX_CACHE=_CACHE)

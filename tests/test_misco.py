@@ -46,6 +46,18 @@ def test_ab_select_elites_then_softmax_draws():
     assert share == pytest.approx(p[3] / p.sum(), abs=0.03)
 
 
+def test_batch_slots_hold_every_batch_the_pool_can_reach():
+    from misco_jax.algorithms.pool import batch_slots
+    assert batch_slots(50, 1000) == 50 and batch_slots(50, 16) == 8 and batch_slots(50, 1) == 1
+    capacity = 16  # the smoke preset's pool: 8 bodies x 2 generations
+    fitness = jnp.linspace(0.0, 1.0, capacity)
+    for count in range(capacity + 1):
+        idx, mask = ab_select(jax.random.PRNGKey(count), fitness, count, max_batch=50, max_elites=35, elites=True,
+                              tau=1.5, paper_alpha=False, slots=batch_slots(50, capacity))
+        assert idx.shape == (8,) and int(mask.sum()) == min(count // 2, 50)
+        assert int(jnp.max(jnp.where(mask, idx, 0))) < max(count, 1)
+
+
 def test_ab_select_paper_alpha():
     fitness = jnp.arange(40, dtype=jnp.float64)
     idx, mask = ab_select(jax.random.PRNGKey(0), fitness, 40, max_batch=50, max_elites=35, elites=True, tau=1.5,
@@ -113,13 +125,6 @@ def test_pool_is_full_error():
 def _run_cli(args, env, **kw):
     return subprocess.Popen([sys.executable, "-m", "experiments.run", "--no-progress", *args], cwd=ROOT, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
-
-
-@pytest.fixture(scope="module")
-def cli_env(tmp_path_factory):
-    env = dict(os.environ)
-    env["MISCO_JAX_CACHE"] = str(tmp_path_factory.mktemp("jaxcache"))
-    return env
 
 
 def _evaluations(path):

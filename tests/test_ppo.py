@@ -10,7 +10,7 @@ import pytest
 import misco_jax
 from misco_jax.rl import networks as nets
 from misco_jax.rl.config import PPOConfig, PPOHyperparams
-from misco_jax.rl.controller import export_controller, load_controller, save_controller
+from misco_jax.rl.controller import actor_action, export_controller, load_controller, save_controller
 from misco_jax.rl.normalize import init_rms, update_rms
 from misco_jax.rl.ppo import _normalised_obs, train, trainer_for
 
@@ -130,6 +130,15 @@ def test_controller_file_roundtrip_and_errors(walker, trained_together, tmp_path
     mean = nets.action_mean(one.params, _normalised_obs(one.obs_rms, obs_padded, walker.obs_mask(params), hyper))
     np.testing.assert_allclose(ctrl.policy_mean(obs), np.asarray(mean)[:len(ctrl.mean_b)], atol=1e-5)
     assert np.all((ctrl(obs * 1e3) >= 0.6) & (ctrl(obs * 1e3) <= 1.6))
+    # the padded in-graph actor (used for the run directory's animations) acts like the numpy callable
+    actor = ctrl.padded_actor(walker.obs_mask(params), walker.action_size)
+    for scale in (1.0, 1e3):
+        padded = jnp.asarray(obs_padded) * scale
+        np.testing.assert_allclose(np.asarray(actor_action(actor, padded)),
+                                   walker.pad_action(ctrl(np.asarray(padded)[np.asarray(walker.obs_mask(params))]),
+                                                     params), atol=1e-5)
+    with pytest.raises(ValueError, match="selects"):
+        ctrl.padded_actor(np.ones(walker.obs_size, bool), walker.action_size)
     with pytest.raises(ValueError, match="shape"):
         ctrl(obs[:-1])
     with pytest.raises(ValueError, match="NaN"):

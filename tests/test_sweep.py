@@ -9,8 +9,12 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _sweep(out, devices, cache, extra=()):
-    env = dict(os.environ, MISCO_JAX_CACHE=str(cache), XLA_FLAGS="--xla_force_host_platform_device_count=4")
+def _sweep(out, devices, cli_env, extra=()):
+    """A tiny MISCO-A sweep: on 4 host devices, or on the one CPU device of a plain process (whose
+    compiled programs the single-run tests have already cached)."""
+    env = dict(cli_env)
+    if devices > 1:
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
     args = [sys.executable, "-m", "experiments.sweep", "--algos", "misco-a", "--groups", "Walker-v0", "--seeds",
             "0", "1", "--preset", "tiny", "--out", str(out), "--devices", str(devices), "--no-progress", *extra]
     proc = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1200)
@@ -27,11 +31,11 @@ RUNS = [f"misco-a-Walker-v0-seed{s}" for s in (0, 1)]  # generation 1 depends on
 
 
 @pytest.fixture(scope="module")
-def sweeps(tmp_path_factory):
+def sweeps(tmp_path_factory, cli_env):
     base = tmp_path_factory.mktemp("sweep")
     one, four = base / "one", base / "four"
-    log_one = _sweep(one, 1, base / "cache")
-    log_four = _sweep(four, 4, base / "cache")
+    log_one = _sweep(one, 1, cli_env)
+    log_four = _sweep(four, 4, cli_env)
     return one, four, log_one, log_four
 
 
@@ -45,10 +49,10 @@ def test_sharded_sweep_equals_single_device(sweeps):
             assert (four / name / f).exists(), (name, f)
 
 
-def test_sweep_resume_of_a_finished_sweep_changes_nothing(sweeps, tmp_path):
+def test_sweep_resume_of_a_finished_sweep_changes_nothing(sweeps, cli_env):
     one = sweeps[0]
     before = {n: (one / n / "evaluations.jsonl").read_bytes() for n in RUNS}
-    log = _sweep(one, 1, tmp_path / "cache", extra=("--resume",))
+    log = _sweep(one, 1, cli_env, extra=("--resume",))
     assert "sweep done" in log and "generation" not in log
     assert {n: (one / n / "evaluations.jsonl").read_bytes() for n in RUNS} == before
 
@@ -61,14 +65,13 @@ def test_sweep_refuses_an_existing_sweep_without_resume(sweeps):
     assert proc.returncode == 2 and "already holds a run" in proc.stderr
 
 
-def test_every_algorithm_runs_end_to_end_and_the_report_reads_them(tmp_path):
+def test_every_algorithm_runs_end_to_end_and_the_report_reads_them(tmp_path, cli_env):
     """One tiny sweep over every --algo (MISCO, its ablations, the five baselines), then the report."""
     from misco_jax.algorithms.registry import ALGORITHMS
     out = tmp_path / "all"
-    env = dict(os.environ, MISCO_JAX_CACHE=str(tmp_path / "cache"))
     proc = subprocess.run([sys.executable, "-m", "experiments.sweep", "--algos", ",".join(ALGORITHMS), "--groups",
                            "Walker-v0", "--seeds", "0", "--preset", "tiny", "--out", str(out), "--no-progress"],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
+                          cwd=ROOT, env=cli_env, capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stderr[-3000:]
     for algo in ALGORITHMS:
         run = out / f"{algo}-Walker-v0-seed0"

@@ -28,7 +28,7 @@ import numpy as np
 from flax import struct
 
 from misco_jax.algorithms.base import Algorithm, Proposal, numpy_rng, ppo_evaluate, run_generation, validate_common
-from misco_jax.algorithms.pool import Pool, ab_select, add_to_pool, empty_pool
+from misco_jax.algorithms.pool import Pool, ab_select, add_to_pool, batch_slots, empty_pool
 from misco_jax.algorithms.propose import propose
 from misco_jax.models import mecvae, umda
 from misco_jax.rl.config import PPOConfig
@@ -96,6 +96,10 @@ class MiscoConfig:
     def pool_capacity(self) -> int:
         return self.pop_size * self.generations
 
+    @property
+    def batch_slots(self) -> int:
+        return batch_slots(self.max_batch, self.pool_capacity)
+
     def model_config(self) -> mecvae.MECVAEConfig:
         overrides = ALGOS[self.algo][1] or {}
         return mecvae.MECVAEConfig(num_tasks=len(self.tasks), nca_update=self.nca_update,
@@ -141,14 +145,14 @@ class MiscoPrograms:
         def select(key, pool: Pool):
             keys = jax.random.split(key, n_tasks)
             idx, mask = jax.vmap(lambda k, f, c: ab_select(
-                k, f, c, max_batch=config.max_batch, max_elites=config.max_elites, elites=config.elites,
+                k, f, c, max_batch=config.max_batch, slots=config.batch_slots, max_elites=config.max_elites, elites=config.elites,
                 tau=config.tau, paper_alpha=config.selection == "paper"))(keys, pool.fitness, pool.count)
             bodies = jnp.take_along_axis(pool.bodies, idx[:, :, None, None], axis=1)
             return bodies, mask
 
         def update(params, opt_state, key, pool: Pool, n_updates, reset_adam):
             self.trace_counts["update"] += 1
-            task_ids = jnp.repeat(jnp.arange(n_tasks, dtype=jnp.int32), config.max_batch)
+            task_ids = jnp.repeat(jnp.arange(n_tasks, dtype=jnp.int32), config.batch_slots)
             if not config.uses_vae:
                 return _update_umda(params, key, pool, select, config), opt_state, jnp.zeros(())
 

@@ -30,7 +30,7 @@ from flax import struct
 from misco_jax.algorithms import base
 from misco_jax.algorithms.base import Proposal, numpy_rng
 from misco_jax.algorithms.misco import GROUPS, MiscoConfig, ModelEDA
-from misco_jax.algorithms.pool import Pool, ab_select, add_to_pool, empty_pool
+from misco_jax.algorithms.pool import Pool, ab_select, add_to_pool, batch_slots, empty_pool
 from misco_jax.algorithms.propose import propose
 from misco_jax.models import mecvae
 from misco_jax.models import morphvae as model
@@ -66,6 +66,10 @@ class Config(base.LoopConfig):
             raise ValueError(f"tau must be > 0, got {self.tau!r}")
         if not isinstance(self.reset_adam_gen0, bool):
             raise ValueError(f"reset_adam_gen0 must be a bool, got {self.reset_adam_gen0!r}")
+
+    @property
+    def batch_slots(self) -> int:
+        return batch_slots(self.max_batch, self.budget)  # the pool holds the whole budget
 
     def model_config(self) -> model.MorphVAEConfig:
         return model.MorphVAEConfig(num_tasks=len(self.tasks))
@@ -105,14 +109,14 @@ class Programs:
         def select(key, pool: Pool):
             keys = jax.random.split(key, n_tasks)
             idx, mask = jax.vmap(lambda k, f, c: ab_select(
-                k, f, c, max_batch=config.max_batch, max_elites=0, elites=False, tau=config.tau,
+                k, f, c, max_batch=config.max_batch, slots=config.batch_slots, max_elites=0, elites=False, tau=config.tau,
                 paper_alpha=False))(keys, pool.fitness, pool.count)
             bodies = jnp.take_along_axis(pool.bodies, idx[:, :, None, None], axis=1)
             return bodies, mask
 
         def update(params, opt_state, key, pool: Pool, n_updates, reset_adam):
             self.trace_counts["update"] += 1
-            task_ids = jnp.repeat(jnp.arange(n_tasks, dtype=jnp.int32), config.max_batch)
+            task_ids = jnp.repeat(jnp.arange(n_tasks, dtype=jnp.int32), config.batch_slots)
 
             def one(_, carry):
                 params, opt_state, key, total = carry

@@ -51,19 +51,28 @@ def batch_sizes(pool_size, max_batch: int, max_elites: int, elites: bool):
     return n, n_elite
 
 
-def ab_select(key, fitness, count, *, max_batch: int, max_elites: int, elites, tau, paper_alpha):
-    """Indices (max_batch,) into one task's pool and their mask, as MISCO's code draws a training batch.
+def batch_slots(max_batch: int, pool_capacity: int) -> int:
+    """The static size of a training batch: n = min(floor(0.5 |P|), max_batch) never exceeds it, so a
+    short run's small pool is not padded to max_batch (50) slots that its mask would all zero."""
+    return max(1, min(max_batch, pool_capacity // 2))
+
+
+def ab_select(key, fitness, count, *, max_batch: int, max_elites: int, elites, tau, paper_alpha,
+              slots: int | None = None):
+    """Indices (slots,) into one task's pool and their mask, as MISCO's code draws a training batch.
 
     Code (default): the nA fittest bodies (A part), then n - nA draws with replacement from the whole
     pool with p proportional to exp(tau * f) (B part). paper_alpha (a bool, data): the paper's fixed
-    alpha = 0.7 elite share of n and softmax(f) without the 1.5. tau, elites and paper_alpha are data."""
+    alpha = 0.7 elite share of n and softmax(f) without the 1.5. tau, elites and paper_alpha are data.
+    slots (static, default max_batch) must be at least the largest n the pool can reach."""
+    slots = max_batch if slots is None else slots
     valid = jnp.arange(fitness.shape[0]) < count
     n, n_elite = batch_sizes(count, max_batch, max_elites, elites)
     n_elite = jnp.where(paper_alpha, jnp.where(elites, jnp.floor(0.7 * n).astype(n.dtype), 0), n_elite)
     scale = jnp.where(paper_alpha, 1.0, tau)
     ranked = jnp.argsort(jnp.where(valid, -fitness, jnp.inf), stable=True)
     logits = jnp.where(valid, scale * fitness, -jnp.inf)
-    drawn = jax.random.categorical(key, logits, shape=(max_batch,))
-    slot = jnp.arange(max_batch)
+    drawn = jax.random.categorical(key, logits, shape=(slots,))
+    slot = jnp.arange(slots)
     idx = jnp.where(slot < n_elite, ranked[jnp.minimum(slot, fitness.shape[0] - 1)], drawn)
     return idx.astype(jnp.int32), slot < n

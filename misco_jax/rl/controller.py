@@ -99,6 +99,41 @@ class LoadedController:
     def __call__(self, obs) -> np.ndarray:
         return np.clip(self.policy_mean(obs).astype(np.float64) + 1.0, ACTION_LOW, ACTION_HIGH)
 
+    def padded_actor(self, obs_mask, action_size: int) -> dict:
+        """The actor as arrays padded to an env's fixed observation and action sizes, for `actor_action`.
+
+        obs_mask (the env's padded observation mask for this body) places the EvoGym-ordered entries;
+        padded observation slots get zero weights and padded actions the rest length 1.0."""
+        obs_index = np.flatnonzero(np.asarray(obs_mask))
+        if obs_index.shape[0] != self.obs_size:
+            raise ValueError(f"the observation mask selects {obs_index.shape[0]} entries, this controller "
+                             f"expects {self.obs_size}")
+        size = np.asarray(obs_mask).shape[0]
+        mean, var = np.zeros(size), np.ones(size)
+        mean[obs_index], var[obs_index] = self.obs_mean, self.obs_var
+        w0 = np.zeros((size, self.layers[0][0].shape[1]), np.float32)
+        w0[obs_index] = self.layers[0][0]
+        mean_w = np.zeros((self.mean_w.shape[0], action_size), np.float32)
+        mean_w[:, :self.action_size] = self.mean_w
+        mean_b = np.zeros(action_size, np.float32)
+        mean_b[:self.action_size] = self.mean_b
+        return {"obs_mean": mean, "obs_scale": np.sqrt(var + self.obs_eps), "obs_clip": np.float64(self.obs_clip),
+                "layers": [(w0, self.layers[0][1])] + list(self.layers[1:]), "mean_w": mean_w, "mean_b": mean_b,
+                "action_live": np.arange(action_size) < self.action_size}
+
+
+def actor_action(actor: dict, obs):
+    """The deterministic EvoGym action of a `LoadedController.padded_actor` for a padded observation, in
+    jax.numpy (jittable, vmappable). Same arithmetic as the numpy callable, up to XLA's float32 rounding."""
+    import jax.numpy as jnp
+
+    x = jnp.clip((obs - actor["obs_mean"]) / actor["obs_scale"], -actor["obs_clip"], actor["obs_clip"])
+    x = x.astype(jnp.float32)
+    for w, b in actor["layers"]:
+        x = jnp.tanh(x @ w + b)
+    a = jnp.clip((x @ actor["mean_w"] + actor["mean_b"]).astype(obs.dtype) + 1.0, ACTION_LOW, ACTION_HIGH)
+    return jnp.where(actor["action_live"], a, 1.0)
+
 
 def load_controller(path) -> LoadedController:
     """Load a controller saved by `save_controller` (e.g. by `python -m experiments.train`)."""

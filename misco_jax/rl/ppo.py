@@ -258,13 +258,16 @@ def run_block(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyper
 
 
 def finish(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyperparams, eval_key, config: PPOConfig):
-    """(saved controller, fitness, final_return) under config.protocol."""
+    """(saved controller, fitness, final_return) under config.protocol.
+
+    final_return is the saved controller's deterministic episode from eval_key. Under max_eval that
+    episode is the evaluation that made it the best, so its recorded return is reused rather than
+    simulated again (-inf if no evaluation was ever valid)."""
     if config.protocol == "max_eval":
-        saved, fitness = ls.best, ls.best_return
-    else:
-        saved = Controller(ls.params, ls.obs_rms)
-        keys = jax.random.split(jax.random.fold_in(eval_key, 1), config.final_episodes)
-        fitness = jnp.mean(jax.vmap(lambda k: evaluate(saved, env, env_params, k, hyper))(keys))
+        return ls.best, ls.best_return, ls.best_return
+    saved = Controller(ls.params, ls.obs_rms)
+    keys = jax.random.split(jax.random.fold_in(eval_key, 1), config.final_episodes)
+    fitness = jnp.mean(jax.vmap(lambda k: evaluate(saved, env, env_params, k, hyper))(keys))
     return saved, fitness, evaluate(saved, env, env_params, eval_key, hyper)
 
 

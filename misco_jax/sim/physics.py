@@ -120,12 +120,13 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     pm = pos.shape[0]
     cd = body.cell_points.shape[0]
     t_points = terrain.points[layout].astype(dtype)
-    all_pos = jnp.concatenate([pos, t_points])
     all_vel = jnp.concatenate([fd_vel, jnp.zeros_like(t_points)])
     all_cells = jnp.concatenate([body.cell_points, terrain.cell_points + pm])
     all_sides = jnp.concatenate([body.cell_side_surface, terrain.cell_side_surface])
 
     corners = pos[body.cell_points]  # (Cd, 4, 2)
+    # every cell's corner positions, gathered once: pairs then copy a cell's 4 corners in one slice
+    cell_corners = jnp.concatenate([corners, t_points[terrain.cell_points]])
     lo, hi = corners.min(axis=1), corners.max(axis=1)
     surf = body.cell_surface
     # Each mask below ends in a reduction over every condition: XLA-CPU cannot fuse a reduction into
@@ -179,8 +180,8 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     # stage 2: each corner P of M tested against cell Rf (shared corners skipped, closed inside test)
     m_pts = all_cells[m_cell]  # (K1, 4)
     r_pts = all_cells[r_cell]  # (K1, 4)
-    p_pos = all_pos[m_pts]  # (K1, 4, 2)
-    r_pos = all_pos[r_pts]  # (K1, 4, 2)
+    p_pos = cell_corners[m_cell]  # (K1, 4, 2)
+    r_pos = cell_corners[r_cell]  # (K1, 4, 2)
     shared = jnp.any(m_pts[:, :, None] == r_pts[:, None, :], axis=-1)  # (K1, 4)
     rel = r_pos[:, None, :, :] - p_pos[:, :, None, :]  # (K1, 4 corners P, 4 corners of Rf, 2)
     tl, tr, br, bl = rel[..., 0, :], rel[..., 1, :], rel[..., 2, :], rel[..., 3, :]
@@ -196,8 +197,9 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     m_p = m_pts[pair_idx]  # (K2, 4)
     r_p = r_pts[pair_idx]  # (K2, 4)
     pid = _pick(m_p, corner)
-    P = all_pos[pid]  # (K2, 2)
-    ra = all_pos[r_p]  # (K2, 4, 2): candidate side j runs from corner j to corner j + 1 (clockwise)
+    m_pos = p_pos[pair_idx]  # (K2, 4, 2)
+    P = _pick(m_pos, corner)  # (K2, 2)
+    ra = r_pos[pair_idx]  # (K2, 4, 2): candidate side j runs from corner j to corner j + 1 (clockwise)
     rb = jnp.roll(ra, -1, axis=1)
     surface = all_sides[r_cell[pair_idx]]  # (K2, 4)
 
@@ -205,7 +207,6 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     # rounding of the segment parameters at exact endpoint contacts). Sides run clockwise, except that
     # interior bottom and left sides keep their creation direction (left to right, top to bottom).
     m_surface = all_sides[m_cell[pair_idx]]  # (K2, 4)
-    m_pos = all_pos[m_p]  # (K2, 4, 2)
     probe_side = jnp.asarray(_PROBE_SIDES)[corner]  # (K2, 2)
     pa_slot = jnp.asarray(_SIDE_START)[probe_side]
     pb_slot = jnp.asarray(_SIDE_END)[probe_side]
