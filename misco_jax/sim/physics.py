@@ -314,21 +314,27 @@ def _rigid_clamp(pos, body: SimBody):
 
     Running the waves in order, each vectorised, is the sequential loop. Each wave is one pass over
     the points, each point reading its partner in the wave's item (an item seen from its other end
-    gives -d, so both ends get EvoGym's update bit for bit): no scatter, one fused kernel per wave."""
+    gives -d, so both ends get EvoGym's update bit for bit): no scatter. x and y are carried as two
+    arrays: each update then reads the per-point factor once, so XLA computes the square root and
+    the divisions in one kernel instead of one kernel each (~8 % of a step for sampled bodies)."""
 
-    def one_wave(k, p):
-        d = p - p[body.wave_partner[k]]
-        length = jnp.sqrt(_dot2(d, d))
-        has = body.wave_has[k]
+    def one_wave(k, xy):
+        px, py = xy
+        mate, has = body.wave_partner[k], body.wave_has[k]
+        dx, dy = px - px[mate], py - py[mate]
+        length = jnp.sqrt(dx * dx + dy * dy)
         safe = jnp.where(has, length, 1.0)
         strain = exact_div(length, 0.1)
         over, under = strain >= RIGID_MAX, strain <= RIGID_MIN
         c1 = jnp.where(over, (length - 0.1 * RIGID_MAX) / (safe * 2), 0.0)
         c2 = jnp.where(under, (length - 0.1 * RIGID_MIN) / (safe * 2), 0.0)
-        c = d * (c1 + c2)[:, None]
-        return jnp.where((has & (over | under))[:, None], p + -RIGID_GAIN * c, p)  # EvoGym moves only these
+        factor = jnp.where(has & (over | under), c1 + c2, 0.0)
+        move = factor != 0  # EvoGym moves only these (a zero correction would move nothing either)
+        return (jnp.where(move, px + -RIGID_GAIN * (dx * factor), px),
+                jnp.where(move, py + -RIGID_GAIN * (dy * factor), py))
 
-    return jax.lax.fori_loop(0, body.n_waves, one_wave, pos)
+    px, py = jax.lax.fori_loop(0, body.n_waves, one_wave, (pos[:, 0], pos[:, 1]))
+    return jnp.stack([px, py], axis=-1)
 
 
 def substep(state: SimState, targets, body: SimBody, terrain: Terrain, layout, capacity: Capacity):
