@@ -99,7 +99,7 @@ def record(a, cmd, wall: float, cpu: float, timed_by: str, out: str | None = Non
     row = {"job": a.job, "command": " ".join(["python"] + cmd[1:]).replace(out, "OUT"), "machine": machine_name(),
            "wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "cpu_percent": round(100 * cpu / wall),
            "compile_cache": "empty", "timed_by": timed_by, "code": a.code or git_commit(), "runs": runs}
-    write_result("job_time", row, key=("machine", "job"))
+    write_result("job_time", row, key=("machine", "job", "code"))
     print(f"{a.job}: {wall / 60:.1f} min wall, {row['cpu_percent']} % CPU, {len(runs)} run(s)", file=sys.stderr)
     if a.json:
         print(json.dumps(row))
