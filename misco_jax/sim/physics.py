@@ -44,6 +44,10 @@ def _dot2(a, b):
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
 
 
+def _perp(v):
+    return jnp.stack([-v[..., 1], v[..., 0]], axis=-1)
+
+
 def exact_div(x, divisor: float):
     """x / divisor as IEEE division: XLA rewrites division by a broadcast scalar into multiplication
     by its reciprocal, which is not bit-identical to EvoGym's C++ division."""
@@ -233,39 +237,34 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     a_id = _pick(r_p, best)
     b_id = _pick(r_p, (best + 1) % 4)
 
-    # penalty, damping and friction (model §4.4), in the C++ order of operations. Each coordinate is
-    # its own (K2,) array: every per-contact scalar (the normal's length, the depth, tanh) is then read
-    # once per output element, and XLA fuses the square roots, divisions and tanh into the force
-    # kernel instead of running each in a kernel of its own.
-    e = eb - ea
-    nvec_x, nvec_y = -e[:, 1], e[:, 0]
-    nlen = jnp.sqrt(nvec_x * nvec_x + nvec_y * nvec_y)
-    safe_len = jnp.where(nlen > 0, nlen, 1.0)
-    n_x, n_y = nvec_x / safe_len, nvec_y / safe_len
-    push = CONTACT_OFFSET + depth
-    normal_x, normal_y = (n_x * CONTACT_K) * push, (n_y * CONTACT_K) * push
-    n_mag = jnp.sqrt(normal_x * normal_x + normal_y * normal_y)
+    # penalty, damping and friction (model §4.4), in the C++ order of operations
+    nvec = _perp(eb - ea)
+    nlen = jnp.sqrt(nvec[:, 0] * nvec[:, 0] + nvec[:, 1] * nvec[:, 1])[:, None]
+    n = nvec / jnp.where(nlen > 0, nlen, 1.0)
+    normal = (n * CONTACT_K) * (CONTACT_OFFSET + depth)[:, None]
+    n_mag = jnp.sqrt(normal[:, 0] * normal[:, 0] + normal[:, 1] * normal[:, 1])
     u_p, u_a, u_b = all_vel[pid], all_vel[a_id], all_vel[b_id]
-    along_p = n_x * u_p[:, 0] + n_y * u_p[:, 1]
-    along_a = n_x * u_a[:, 0] + n_y * u_a[:, 1]
-    along_b = n_x * u_b[:, 0] + n_y * u_b[:, 1]
-    damp_p = (((n_x * -1.0) * along_p) * CONTACT_DAMPING, ((n_y * -1.0) * along_p) * CONTACT_DAMPING)
-    damp_a = ((n_x * along_a) * CONTACT_DAMPING, (n_y * along_a) * CONTACT_DAMPING)
-    damp_b = ((n_x * along_b) * CONTACT_DAMPING, (n_y * along_b) * CONTACT_DAMPING)
-    tau_x, tau_y = -n_y, n_x
-    xi = tau_x * u_p[:, 0] + tau_y * u_p[:, 1]
+
+    def along_n(u):
+        return (n[:, 0] * u[:, 0] + n[:, 1] * u[:, 1])[:, None]
+
+    damp_p = ((n * -1.0) * along_n(u_p)) * CONTACT_DAMPING
+    damp_a = (n * along_n(u_a)) * CONTACT_DAMPING
+    damp_b = (n * along_n(u_b)) * CONTACT_DAMPING
+    tau = _perp(n)
+    xi = tau[:, 0] * u_p[:, 0] + tau[:, 1] * u_p[:, 1]
     flip = xi < 0
-    tau_x, tau_y = jnp.where(flip, -tau_x, tau_x), jnp.where(flip, -tau_y, tau_y)
+    tau = jnp.where(flip[:, None], -tau, tau)
     xi = jnp.abs(xi)
     mu_n = jnp.where(active, FRICTION_MU * n_mag, 1.0)  # unused slots must not make 0/0
-    slip = jnp.tanh(xi / mu_n)
-    fric = tuple(((((FRICTION_GAIN * t) * -1.0) * FRICTION_MU) * n_mag) * slip for t in (tau_x, tau_y))
-    normal = (normal_x, normal_y)
-    f_p = [jnp.where(active, w * ((normal[c] + damp_p[c]) + fric[c]), 0.0) for c in (0, 1)]
-    f_a = [jnp.where(active, -w * ((normal[c] / 2 + damp_a[c] / 2) + fric[c] / 2), 0.0) for c in (0, 1)]
-    f_b = [jnp.where(active, -w * ((normal[c] / 2 + damp_b[c] / 2) + fric[c] / 2), 0.0) for c in (0, 1)]
+    fric = ((((FRICTION_GAIN * tau) * -1.0) * FRICTION_MU) * n_mag[:, None]) * jnp.tanh(xi / mu_n)[:, None]
+    live = active[:, None]
+    wa = w[:, None]
+    f_p = jnp.where(live, wa * ((normal + damp_p) + fric), 0.0)
+    f_a = jnp.where(live, -wa * ((normal / 2 + damp_a / 2) + fric / 2), 0.0)
+    f_b = jnp.where(live, -wa * ((normal / 2 + damp_b / 2) + fric / 2), 0.0)
     ids = jnp.concatenate([pid, a_id, b_id])
-    forces = jnp.stack([jnp.concatenate([f_p[c], f_a[c], f_b[c]]) for c in (0, 1)], axis=-1)
+    forces = jnp.concatenate([f_p, f_a, f_b])
     contact = jnp.zeros((pm, 2), dtype).at[ids].add(forces, mode="drop")  # terrain ids are >= pm
     overflow = (n_pairs > capacity.pairs) | (n_hits > capacity.contacts) | window_overflow
     return contact, overlap, overflow
