@@ -59,8 +59,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--attention-mask", choices=["code", "local"], default="code")
     p.add_argument("--out", default=None, help="run directory (default runs/<algo>-<tasks>-seed<seed>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    add_workers_flag(p)
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+def add_workers_flag(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=int, default=None,
+                   help="PPO worker processes training tasks side by side (default: one per CPU core on a CPU, "
+                        "none on an accelerator; 1 trains in this process). Results do not depend on it.")
+
+
+def worker_pool(workers):
+    """A context holding a WorkerPool of `workers` processes (None: the default), or None for in-process."""
+    import contextlib
+    from misco_jax.algorithms.workers import WorkerPool, default_workers
+    workers = default_workers() if workers is None else workers
+    if workers <= 1:
+        return contextlib.nullcontext(None)
+    return WorkerPool(workers)
 
 
 def preset_fields(algo: str, preset: str, generations=None) -> dict:
@@ -325,9 +342,15 @@ class Run:
 
 
 # ------------------------------------------------------------------------------------------- main
+# Worker processes advance the PPO bar by fractions of an update: show it with one decimal.
+_TRAIN_BAR = "{l_bar}{bar}| {n:.1f}/{total_fmt} [{elapsed}<{remaining}]"
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.workers is not None and args.workers < 1:
+        parser.error(f"--workers must be 1 or more, got {args.workers}")
     try:
         config = make_config(args)
     except ValueError as e:
@@ -347,14 +370,17 @@ def main(argv=None) -> int:
     total = config.budget * len(config.tasks)
     bar = tqdm(total=total, initial=run.evaluations(), desc=f"{args.algo} evaluations", unit="eval", file=sys.stderr,
                disable=args.no_progress)
-    while not run.done:
-        train_bar = tqdm(total=config.ppo.num_updates * len(config.tasks), desc=f"gen {int(run.state.generation)} PPO",
-                         unit="update", file=sys.stderr, leave=False, disable=args.no_progress)
-        [(state, report)] = run_generation([(run.algo, run.state)], progress=lambda n, _: train_bar.update(n))
-        train_bar.close()
-        message = run.record_generation(state, report)
-        bar.update(run.evaluations() - bar.n)
-        bar.write(message, file=sys.stderr)
+    with worker_pool(args.workers) as pool:
+        while not run.done:
+            train_bar = tqdm(total=config.ppo.num_updates * len(config.tasks),
+                             desc=f"gen {int(run.state.generation)} PPO", unit="update", file=sys.stderr,
+                             leave=False, disable=args.no_progress, bar_format=_TRAIN_BAR)
+            [(state, report)] = run_generation([(run.algo, run.state)], pool=pool,
+                                               progress=lambda n, _: train_bar.update(n))
+            train_bar.close()
+            message = run.record_generation(state, report)
+            bar.update(run.evaluations() - bar.n)
+            bar.write(message, file=sys.stderr)
     bar.close()
     summary = run.finish()
     print_summary(summary, time.perf_counter() - t_start)

@@ -20,7 +20,8 @@ import time
 import misco_jax  # noqa: F401  (x64 and XLA flags before JAX starts)
 import jax
 
-from experiments.run import PRESETS, Run, RunError, build_config, print_summary, use_compilation_cache
+from experiments.run import (PRESETS, Run, RunError, add_workers_flag, build_config, print_summary,
+                             use_compilation_cache, worker_pool)
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.misco import GROUPS
@@ -41,6 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0, for a multi-host sweep")
     p.add_argument("--num-processes", type=int, default=None)
     p.add_argument("--process-id", type=int, default=None)
+    add_workers_flag(p)
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -85,16 +87,22 @@ def main(argv=None) -> int:
         parser.error(f"--devices {args.devices}: only {len(devices)} local devices")
     from misco_jax.sharding import body_mesh
     mesh = body_mesh(devices) if len(devices) > 1 else None
+    if mesh is not None and args.workers not in (None, 1):
+        parser.error("--workers trains on one device per process; it cannot be combined with a multi-device mesh "
+                     "(use --devices 1)")
+    if args.workers is not None and args.workers < 1:
+        parser.error(f"--workers must be 1 or more, got {args.workers}")
     log = (lambda m: print(m, file=sys.stderr)) if primary else (lambda m: None)
     log(f"sweep: {len(runs)} runs on {len(devices)} device(s) ({devices[0].platform})")
     t0 = time.perf_counter()
-    while True:
-        active = [r for r in runs if not r.done]
-        if not active:
-            break
-        results = run_generation([(r.algo, r.state) for r in active], mesh=mesh)
-        for run, (state, report) in zip(active, results):
-            log(run.record_generation(state, report))
+    with worker_pool(1 if mesh is not None else args.workers) as pool:
+        while True:
+            active = [r for r in runs if not r.done]
+            if not active:
+                break
+            results = run_generation([(r.algo, r.state) for r in active], mesh=mesh, pool=pool)
+            for run, (state, report) in zip(active, results):
+                log(run.record_generation(state, report))
     for run in runs:
         if primary and not os.path.exists(run.dir.file("plots", "kde.png")):
             print_summary(run.finish(), time.perf_counter() - t0)

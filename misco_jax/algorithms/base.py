@@ -203,14 +203,43 @@ def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *
     return Evaluation(fitness, overflow, export)
 
 
-def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None):
+def evaluate_in_pool(pool, task_bodies: dict, ppo: PPOConfig, seed: int, progress=None) -> dict:
+    """Every task's bodies trained by a workers.WorkerPool, each task cut into about one job per worker.
+
+    Returns {task: (Evaluation, seconds)}, seconds being the summed training time of the task's jobs."""
+    from misco_jax.algorithms.workers import chunk_sizes
+    jobs, owner = [], []
+    for task, bodies in task_bodies.items():
+        start = 0
+        for size in chunk_sizes(len(bodies), pool.workers):
+            jobs.append((task, bodies[start:start + size], size / len(bodies)))
+            owner.append(task)
+            start += size
+    results = pool.evaluate(jobs, ppo, seed, progress=progress)
+    out = {}
+    for task, bodies in task_bodies.items():
+        parts = [r for r, t in zip(results, owner) if t == task]
+        controllers = [c for r in parts for c in r["controllers"]]
+        ev = Evaluation(np.concatenate([r["fitness"] for r in parts]) if parts else np.zeros(0),
+                        np.concatenate([r["contact_overflow"] for r in parts]) if parts else np.zeros(0, bool),
+                        lambda i, c=controllers: c[i])
+        out[task] = (ev, sum(r["seconds"] for r in parts))
+    return out
+
+
+def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None, pool=None):
     """One generation of several runs at once: members is a list of (algorithm, state).
 
     Every run asks; the bodies of each task that need training are concatenated across runs into one PPO
-    population (the runs must share the PPO settings); then every run is told its fitness. Returns a list of
+    population (the runs must share the PPO settings); then every run is told its fitness. With a
+    workers.WorkerPool (`pool`, exclusive with a mesh and a custom `evaluate`), the tasks' populations are
+    trained in its worker processes side by side, with the same results. Returns a list of
     (new state, report), report['tasks'][task] holding bodies, fitness, seconds (the task's training time,
     shared out per body), best_controller (export of the run's fittest new body, or None), contact_overflow
     and the proposal's stats."""
+    if pool is not None and (mesh is not None or evaluate is not ppo_evaluate):
+        raise ValueError("run_generation: a worker pool trains with ppo_evaluate on one device per worker; "
+                         "pass either pool or mesh / evaluate")
     if not members:
         return []
     ppo, seed = members[0][0].config.ppo, members[0][0].config.ppo_seed
@@ -225,6 +254,7 @@ def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None):
     tasks = list(dict.fromkeys(t for _, props, _ in asked for t in props))
     fitness = [{t: p.preset.copy() for t, p in props.items()} for _, props, _ in asked]
     extras = [{} for _ in asked]
+    wheres, task_bodies = {}, {}
     for task in tasks:
         where, bodies = [], []
         for m, (_, props, _) in enumerate(asked):
@@ -232,10 +262,19 @@ def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None):
                 for i in np.flatnonzero(np.isnan(props[task].preset)):
                     where.append((m, int(i)))
                     bodies.append(props[task].bodies[i])
-        t0 = time.perf_counter()
-        ev = evaluate(task, np.stack(bodies) if bodies else np.zeros((0, 5, 5), np.int64), ppo, seed, mesh=mesh,
-                      progress=progress)
-        seconds = time.perf_counter() - t0
+        wheres[task] = where
+        task_bodies[task] = np.stack(bodies) if bodies else np.zeros((0, 5, 5), np.int64)
+    if pool is not None:
+        evaluated = evaluate_in_pool(pool, task_bodies, ppo, seed, progress=progress)
+    else:
+        evaluated = {}
+        for task in tasks:
+            t0 = time.perf_counter()
+            ev = evaluate(task, task_bodies[task], ppo, seed, mesh=mesh, progress=progress)
+            evaluated[task] = (ev, time.perf_counter() - t0)
+    for task in tasks:
+        where = wheres[task]
+        ev, seconds = evaluated[task]
         per_member: dict[int, list[tuple[int, int]]] = {}
         for j, (m, i) in enumerate(where):
             fitness[m][task][i] = ev.fitness[j]
