@@ -9,7 +9,14 @@ updates per body) and a MISCO generation (3 tasks x 25 bodies x 1,001 updates) a
 labelled so. --baseline sb3 also trains bodies of the same population with the real EvoGym and
 stable-baselines3 (development only) in this process, and reports the ratio. With --json the last
 line on stdout is one JSON object for the last population: env_steps_per_s, seconds, compile_s.
-Results merge into benchmarks/results/ppo_population.json (keyed by machine, task, population, updates).
+Results merge into benchmarks/results/ppo_population.json (keyed by machine, task, population, updates,
+workers).
+
+--workers N trains the population as `python -m experiments.run` does on a CPU: cut into jobs of a
+multiple of 8 bodies, trained side by side in N worker processes (misco_jax.algorithms.workers). The
+workers first train the same jobs for 11 updates (the same compiled programs) to compile them into a
+temporary persistent cache; the timed run then still re-traces and loads them from that cache, so
+its seconds include a few seconds of that per worker.
 """
 from __future__ import annotations
 
@@ -53,6 +60,28 @@ def time_misco(task: str, bodies: list, updates: int) -> dict:
             "contact_overflow": int(np.sum(result.metrics["contact_overflow"]))}
 
 
+def time_misco_workers(task: str, bodies: list, updates: int, workers: int) -> dict:
+    import tempfile
+    from misco_jax.algorithms.base import evaluate_in_pool
+    from misco_jax.algorithms.workers import WorkerPool
+    jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="ppo-population-cache-"))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    task_bodies = {task: np.stack(bodies)}
+    with WorkerPool(workers) as pool:
+        t0 = time.perf_counter()
+        evaluate_in_pool(pool, task_bodies, PPOConfig(num_updates=11), 0)  # same programs as 50 updates
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        config = PPOConfig(num_updates=updates)
+        evaluated = evaluate_in_pool(pool, task_bodies, config, 0)
+        seconds = time.perf_counter() - t0
+    ev, _ = evaluated[task]
+    steps = config.env_steps * len(bodies)
+    return {"seconds": seconds, "compile_s": compile_s, "compile_note": "warm-up of 11 updates, compile included",
+            "env_steps": steps, "env_steps_per_s": steps / seconds, "workers": workers,
+            "fitness_median": float(np.median(ev.fitness)), "contact_overflow": int(np.sum(ev.contact_overflow))}
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", default="Walker-v0")
@@ -61,19 +90,21 @@ def main(argv=None) -> dict:
     p.add_argument("--baseline", choices=["none", "sb3"], default="none")
     p.add_argument("--baseline-bodies", type=int, default=2, help="bodies of the population timed with SB3")
     p.add_argument("--baseline-updates", type=int, default=10)
+    p.add_argument("--workers", type=int, default=1, help="worker processes (1: this process, as before)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--no-record", action="store_true")
     args = p.parse_args(argv)
-    if any(n <= 0 for n in args.population) or args.updates <= 0:
-        p.error("--population and --updates must be positive")
+    if any(n <= 0 for n in args.population) or args.updates <= 0 or args.workers <= 0:
+        p.error("--population, --updates and --workers must be positive")
     machine = machine_name()
     row = {}
     for n in args.population:
         bodies = population(n)
-        m = time_misco(args.task, bodies, args.updates)
+        m = (time_misco(args.task, bodies, args.updates) if args.workers == 1
+             else time_misco_workers(args.task, bodies, args.updates, args.workers))
         per_update = m["seconds"] / args.updates
         row = {"machine": machine, "device": jax.devices()[0].platform, "task": args.task, "population": n,
-               "updates": args.updates, **m,
+               "updates": args.updates, "workers": args.workers, **m,
                "extrapolated_paper_budget_s": per_update * PAPER_UPDATES,
                "extrapolated_generation_3x25_s": (per_update * PAPER_UPDATES * 3 * 25 / n),
                "extrapolation_note": "linear in updates from the measured run; the generation figure scales "
@@ -89,7 +120,7 @@ def main(argv=None) -> dict:
               + (f"; EvoGym+SB3 {row['sb3_env_steps_per_s']:.0f}/s, ratio {row['ratio_to_sb3']:.2f}"
                  if "sb3_env_steps_per_s" in row else ""), file=sys.stderr)
         if not args.no_record:
-            write_result("ppo_population", row, ("machine", "task", "population", "updates"))
+            write_result("ppo_population", row, ("machine", "task", "population", "updates", "workers"))
     if args.json:
         print(json.dumps({k: row[k] for k in ("env_steps_per_s", "seconds", "compile_s")} | row))
     return row

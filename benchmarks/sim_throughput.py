@@ -6,7 +6,11 @@ One env step is 30 substeps. Every env in the batch runs the same body (or --bod
 random actions in [0.6, 1.6] drawn from a fixed seed inside the compiled loop. Compile time is
 measured separately and not counted in the rate; at least --steps env steps are timed after a
 warm-up call. With --json the last line on stdout is one JSON object. Results are also merged into
-benchmarks/results/sim_throughput.json (keyed by machine, task, batch and precision).
+benchmarks/results/sim_throughput.json (keyed by machine, task, batch, precision and processes).
+
+--processes N splits the batch over N spawned processes (one XLA-CPU program each; on a CPU one
+program keeps about one core busy), timed side by side: the rate is every process's env steps over
+the slowest one's time. EvoGym is timed in this process between those measurements, never alongside.
 """
 from __future__ import annotations
 
@@ -71,14 +75,54 @@ def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, see
     jax.block_until_ready(carry[2])
 
     def measure() -> float:
-        """Env steps per second over `calls` calls of `per_call` steps for every env of the batch."""
+        """Seconds for `calls` calls of `per_call` steps for every env of the batch."""
         t0 = time.perf_counter()
         for _ in range(calls):
             carry[0], carry[1], total = compiled(carry[0], carry[1], params)
         jax.block_until_ready(total)
-        return batch * per_call * calls / (time.perf_counter() - t0)
+        return time.perf_counter() - t0
 
     return compile_s, measure, batch * per_call * calls
+
+
+def _process_main(conn, task, batch, precision, bodies, steps, seed):
+    """One process of a --processes run: compile, then time a measurement whenever the parent asks."""
+    compile_s, measure, timed = prepare_misco(task, batch, precision, bodies, steps, seed)
+    conn.send((compile_s, timed))
+    while conn.recv() == "measure":
+        conn.send(measure())
+
+
+def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int, seed: int, processes: int):
+    """The batch split over `processes` spawned processes; returns (compile s, measure -> seconds, steps).
+
+    Each process gets its own seed offset, so the processes do not replay identical random actions."""
+    import multiprocessing
+    context = multiprocessing.get_context("spawn")
+    shares = [batch // processes + (i < batch % processes) for i in range(processes)]
+    pipes, procs = [], []
+    for i, share in enumerate(shares):
+        parent, child = context.Pipe()
+        proc = context.Process(target=_process_main, args=(child, task, share, precision, bodies, steps, seed + i),
+                               daemon=True)
+        proc.start()
+        pipes.append(parent)
+        procs.append(proc)
+    ready = [p.recv() for p in pipes]
+
+    def measure() -> float:
+        for p in pipes:
+            p.send("measure")
+        return max(p.recv() for p in pipes)
+
+    def close():
+        for p in pipes:
+            p.send("stop")
+        for proc in procs:
+            proc.join(timeout=30)
+
+    measure.close = close
+    return max(c for c, _ in ready), measure, sum(t for _, t in ready)
 
 
 def prepare_evogym(task: str, body, steps: int, seed: int):
@@ -118,12 +162,16 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=3,
                     help="alternating measurements of misco-jax and EvoGym; medians are reported")
+    ap.add_argument("--processes", type=int, default=1,
+                    help="split each batch over this many processes, timed side by side (default 1)")
     ap.add_argument("--no-evogym", action="store_true", help="skip the EvoGym comparison")
     ap.add_argument("--no-record", action="store_true", help="do not write benchmarks/results/")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
-    if a.steps <= 0 or a.repeats <= 0 or any(b <= 0 for b in a.batch):
-        ap.error("--steps, --repeats and --batch must be positive")
+    if a.steps <= 0 or a.repeats <= 0 or a.processes <= 0 or any(b <= 0 for b in a.batch):
+        ap.error("--steps, --repeats, --processes and --batch must be positive")
+    if any(b < a.processes for b in a.batch):
+        ap.error("every --batch must hold at least one env per process")
     bodies = [DEFAULT_BODY]
     if a.bodies:
         text = open(a.bodies).read() if os.path.isfile(a.bodies) else a.bodies
@@ -134,14 +182,20 @@ def main(argv=None) -> dict:
     for task in tasks:
         evogym = None if a.no_evogym else prepare_evogym(task, bodies[0], 500, a.seed)
         for batch in a.batch:
-            compile_s, measure, timed = prepare_misco(task, batch, a.precision, bodies, a.steps, a.seed)
+            if a.processes == 1:
+                compile_s, measure, timed = prepare_misco(task, batch, a.precision, bodies, a.steps, a.seed)
+            else:
+                compile_s, measure, timed = prepare_processes(task, batch, a.precision, bodies, a.steps, a.seed,
+                                                              a.processes)
             ours, theirs = [], []
             for _ in range(a.repeats):  # alternate, so that load on the shared machine hits both alike
-                ours.append(measure())
+                ours.append(timed / measure())
                 if evogym is not None:
                     theirs.append(evogym())
+            if hasattr(measure, "close"):
+                measure.close()
             row = {"task": task, "batch": batch, "precision": a.precision, "device": jax.devices()[0].platform,
-                   "machine": machine_name(), "fma": fma, "env_steps_per_s": statistics.median(ours),
+                   "machine": machine_name(), "fma": fma, "processes": a.processes, "env_steps_per_s": statistics.median(ours),
                    "compile_s": compile_s, "timed_env_steps_per_repeat": timed, "repeats": a.repeats,
                    "env_steps_per_s_all": ours}
             if theirs:
@@ -149,12 +203,13 @@ def main(argv=None) -> dict:
                 row["evogym_env_steps_per_s_all"] = theirs
                 row["ratio"] = row["env_steps_per_s"] / row["evogym_env_steps_per_s"]
             rows.append(row)
-            print(f"{task:18s} batch {batch:6d} {a.precision}: {row['env_steps_per_s']:10.0f} env steps/s "
+            print(f"{task:18s} batch {batch:6d} {a.precision} x{a.processes} process(es): {row['env_steps_per_s']:10.0f} env steps/s "
                   f"(compile {compile_s:.1f} s)"
                   + (f", EvoGym {row['evogym_env_steps_per_s']:.0f}/s, ratio {row['ratio']:.2f}" if theirs else ""),
                   file=sys.stderr, flush=True)
             if not a.no_record:
-                write_result("sim_throughput", row, key=("machine", "task", "batch", "precision", "device", "fma"))
+                write_result("sim_throughput", row, key=("machine", "task", "batch", "precision", "device", "fma",
+                                                          "processes"))
     out = rows[0] if len(rows) == 1 else {"rows": rows, **rows[-1]}
     if a.json:
         print(json.dumps(out))
