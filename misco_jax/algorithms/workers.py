@@ -21,6 +21,8 @@ import time
 
 import numpy as np
 
+from misco_jax.algorithms.base import bucket_size, ppo_evaluate
+
 # Set once per worker process by _worker_init (the executor's initializer); never set in the parent.
 _PROGRESS_QUEUE = None
 
@@ -59,8 +61,6 @@ def _worker_init(parent_pid: int, cache_dir: str | None, min_compile_secs: float
 
 
 def _run_job(job_id: int, task: str, bodies: np.ndarray, ppo, ppo_seed: int, share: float) -> dict:
-    from misco_jax.algorithms.base import ppo_evaluate
-
     def progress(n, _state):
         if _PROGRESS_QUEUE is not None:
             _PROGRESS_QUEUE.put(n * share)
@@ -76,8 +76,7 @@ def chunk_sizes(n: int, workers: int, multiple: int = 8) -> list[int]:
     about one job per worker, so that a large population keeps every worker busy."""
     if n <= 0:
         return []
-    per_job = -(-n // max(workers, 1))
-    size = max(multiple, -(-per_job // multiple) * multiple)
+    size = bucket_size(-(-n // max(workers, 1)), multiple)
     out = [size] * (n // size)
     return out + ([n % size] if n % size else [])
 
@@ -90,6 +89,7 @@ class WorkerPool:
             raise ValueError(f"workers must be a positive integer, got {workers!r}")
         import jax
         self.workers = workers
+        self._seconds_per_body: dict[str, float] = {}  # measured per task, to start the longest jobs first
         context = multiprocessing.get_context("spawn")  # JAX's threads do not survive fork
         self._progress = context.Queue()
         cache_dir = jax.config.jax_compilation_cache_dir
@@ -100,9 +100,11 @@ class WorkerPool:
 
     def evaluate(self, jobs, ppo, ppo_seed: int, progress=None) -> list[dict]:
         """Train every job, a list of (task, bodies, share) with share the fraction of the task's bodies it
-        holds (for progress: a task's bar advances by num_updates in all). Returns, in job order, dicts with
-        fitness (n,), contact_overflow (n,), controllers (n npz dicts, rl.controller layout) and seconds."""
-        order = sorted(range(len(jobs)), key=lambda j: -len(jobs[j][1]))  # largest first: better packing
+        holds (for progress: a task's bar advances by num_updates in all). Jobs start longest first, by body
+        count and each task's cost per body in earlier calls (results never depend on the order). Returns,
+        in job order, dicts with fitness (n,), contact_overflow (n,), controllers (n npz dicts,
+        rl.controller layout) and seconds."""
+        order = sorted(range(len(jobs)), key=lambda j: -self._expected_seconds(jobs[j][0], len(jobs[j][1])))
         pending = {self._executor.submit(_run_job, j, jobs[j][0], np.asarray(jobs[j][1]), ppo, ppo_seed,
                                          jobs[j][2]): j for j in order}
         results: dict[int, dict] = {}
@@ -119,7 +121,14 @@ class WorkerPool:
             for f in pending:
                 f.cancel()
         self._drain(progress)
+        for j, r in results.items():
+            self._seconds_per_body[jobs[j][0]] = r["seconds"] / bucket_size(len(jobs[j][1]))
         return [results[j] for j in range(len(jobs))]
+
+    def _expected_seconds(self, task: str, n: int) -> float:
+        """For scheduling only (longest job first): n bodies times the task's last measured cost per body."""
+        known = list(self._seconds_per_body.values())
+        return bucket_size(n) * self._seconds_per_body.get(task, max(known) if known else 1.0)
 
     def _drain(self, progress) -> None:
         while True:
