@@ -64,8 +64,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be 1 or more, got {value}")
+    return value
+
+
 def add_workers_flag(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--workers", type=int, default=None,
+    p.add_argument("--workers", type=_positive_int, default=None,
                    help="PPO worker processes training tasks side by side (default: one per CPU core on a CPU, "
                         "none on an accelerator; 1 trains in this process). Results do not depend on it.")
 
@@ -349,8 +356,6 @@ _TRAIN_BAR = "{l_bar}{bar}| {n:.1f}/{total_fmt} [{elapsed}<{remaining}]"
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.workers is not None and args.workers < 1:
-        parser.error(f"--workers must be 1 or more, got {args.workers}")
     try:
         config = make_config(args)
     except ValueError as e:

@@ -90,8 +90,6 @@ def main(argv=None) -> int:
     if mesh is not None and args.workers not in (None, 1):
         parser.error("--workers trains on one device per process; it cannot be combined with a multi-device mesh "
                      "(use --devices 1)")
-    if args.workers is not None and args.workers < 1:
-        parser.error(f"--workers must be 1 or more, got {args.workers}")
     log = (lambda m: print(m, file=sys.stderr)) if primary else (lambda m: None)
     log(f"sweep: {len(runs)} runs on {len(devices)} device(s) ({devices[0].platform})")
     t0 = time.perf_counter()

@@ -2,7 +2,6 @@
 
 That a run trained in worker processes equals one trained in-process, and that workers die with a
 killed parent, is tested end to end in tests/test_misco.py (kill-and-resume)."""
-import numpy as np
 import pytest
 
 from misco_jax.algorithms.base import run_generation

@@ -60,14 +60,14 @@ def _worker_init(parent_pid: int, cache_dir: str | None, min_compile_secs: float
         jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_secs)
 
 
-def _run_job(job_id: int, task: str, bodies: np.ndarray, ppo, ppo_seed: int, share: float) -> dict:
+def _run_job(task: str, bodies: np.ndarray, ppo, ppo_seed: int, share: float) -> dict:
     def progress(n, _state):
         if _PROGRESS_QUEUE is not None:
             _PROGRESS_QUEUE.put(n * share)
 
     t0 = time.perf_counter()
     ev = ppo_evaluate(task, bodies, ppo, ppo_seed, progress=progress)
-    return {"job": job_id, "fitness": ev.fitness, "contact_overflow": ev.contact_overflow,
+    return {"fitness": ev.fitness, "contact_overflow": ev.contact_overflow,
             "controllers": [ev.export(i) for i in range(len(bodies))], "seconds": time.perf_counter() - t0}
 
 
@@ -105,7 +105,7 @@ class WorkerPool:
         in job order, dicts with fitness (n,), contact_overflow (n,), controllers (n npz dicts,
         rl.controller layout) and seconds."""
         order = sorted(range(len(jobs)), key=lambda j: -self._expected_seconds(jobs[j][0], len(jobs[j][1])))
-        pending = {self._executor.submit(_run_job, j, jobs[j][0], np.asarray(jobs[j][1]), ppo, ppo_seed,
+        pending = {self._executor.submit(_run_job, jobs[j][0], np.asarray(jobs[j][1]), ppo, ppo_seed,
                                          jobs[j][2]): j for j in order}
         results: dict[int, dict] = {}
         try:
