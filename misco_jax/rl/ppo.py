@@ -209,8 +209,12 @@ def update_learner(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPO
     return ls, {k: metrics[k].astype(jnp.float32) for k in METRICS}
 
 
-def evaluate(controller: Controller, env: Env, env_params: EnvParams, key, hyper: PPOHyperparams) -> jnp.ndarray:
-    """Return of one deterministic episode (the Gaussian mean, frozen observation statistics, raw reward)."""
+def evaluate(controller: Controller, env: Env, env_params: EnvParams, key, hyper: PPOHyperparams,
+             skip=False) -> jnp.ndarray:
+    """Return of one deterministic episode (the Gaussian mean, frozen observation statistics, raw reward).
+
+    With `skip` true the episode is not run (the return is 0): under vmap, a member whose evaluation
+    would be discarded then adds no iterations to the batched while loop."""
     obs_mask, act_mask = env.obs_mask(env_params), env.action_mask(env_params)
     obs, state = env.reset(key, env_params)
 
@@ -224,14 +228,15 @@ def evaluate(controller: Controller, env: Env, env_params: EnvParams, key, hyper
         obs, state, reward, terminated, _ = env.step_no_reset(state, _env_action(mean, act_mask, env.dtype), env_params)
         return t + 1, state, obs, total + reward, terminated
 
-    init = (jnp.int32(0), state, obs, jnp.zeros((), env.dtype), jnp.array(False))
+    init = (jnp.int32(0), state, obs, jnp.zeros((), env.dtype), jnp.asarray(skip, bool))
     return jax.lax.while_loop(running, one, init)[3]
 
 
 def _evaluate_and_track(ls: LearnerState, env: Env, env_params: EnvParams, hyper, eval_key, mode):
     current = Controller(ls.params, ls.obs_rms)
-    score = evaluate(current, env, env_params, eval_key, hyper)
     valid = (ls.episodes_done >= 2) | (mode == FORCED_EVAL)
+    # MISCO skips an evaluation until two training episodes have ended (usually the one at update 0)
+    score = evaluate(current, env, env_params, eval_key, hyper, skip=~valid)
     better = valid & (score > ls.best_return)
     best = jax.tree.map(lambda new, old: jnp.where(better, new, old), current, ls.best)
     ls = ls.replace(best=best, best_return=jnp.where(better, score, ls.best_return))
