@@ -12,8 +12,9 @@ line on stdout is one JSON object for the last population: env_steps_per_s, seco
 Results merge into benchmarks/results/ppo_population.json (keyed by machine, task, population, updates,
 workers).
 
---workers N trains the population as `python -m experiments.run` does on a CPU: cut into jobs of a
-multiple of 8 bodies, trained side by side in N worker processes (misco_jax.algorithms.workers). The
+--workers N trains the population in N worker processes side by side (misco_jax.algorithms.workers), cut
+into even jobs with no padding, as suits a fixed population (25 bodies on 2 workers: 13 + 12;
+`python -m experiments.run` pads its jobs to multiples of 8 so that later generations reuse programs). The
 workers first train the same jobs for 11 updates (the same compiled programs) to compile them into a
 temporary persistent cache; the timed run then still re-traces and loads them from that cache, so
 its seconds include a few seconds of that per worker.
@@ -69,11 +70,12 @@ def time_misco_workers(task: str, bodies: list, updates: int, workers: int) -> d
     task_bodies = {task: np.stack(bodies)}
     with WorkerPool(workers) as pool:
         t0 = time.perf_counter()
-        evaluate_in_pool(pool, task_bodies, PPOConfig(num_updates=11), 0)  # same programs as 50 updates
+        # a fixed population: even jobs, no padding (pad_multiple=1); 11 updates compile the same programs
+        evaluate_in_pool(pool, task_bodies, PPOConfig(num_updates=11), 0, pad_multiple=1)
         compile_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         config = PPOConfig(num_updates=updates)
-        evaluated = evaluate_in_pool(pool, task_bodies, config, 0)
+        evaluated = evaluate_in_pool(pool, task_bodies, config, 0, pad_multiple=1)
         seconds = time.perf_counter() - t0
     ev, _ = evaluated[task]
     steps = config.env_steps * len(bodies)

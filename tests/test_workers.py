@@ -4,7 +4,7 @@ That a run trained in worker processes equals one trained in-process, and that w
 killed parent, is tested end to end in tests/test_misco.py (kill-and-resume)."""
 import pytest
 
-from misco_jax.algorithms.base import run_generation
+from misco_jax.algorithms.base import bucket_size, run_generation
 from misco_jax.algorithms.workers import WorkerPool, chunk_sizes
 
 
@@ -21,6 +21,18 @@ def test_chunks_are_multiples_of_eight_and_cover_every_body():
             assert sum(sizes) == n
             assert all(s % 8 == 0 for s in sizes[:-1])
             assert len(sizes) <= max(workers, 1) + 1
+
+
+def test_a_fixed_population_splits_evenly_and_no_batch_holds_two():
+    assert chunk_sizes(25, 2, 1) == [13, 12]
+    assert chunk_sizes(56, 2, 1) == [28, 28]
+    assert chunk_sizes(3, 2, 1) == [2, 1]
+    for n in range(1, 60):
+        sizes = chunk_sizes(n, 2, 1)
+        assert sum(sizes) == n and max(sizes) - min(sizes) <= 1
+    # a 2-member batch compiles differently (base.bucket_size), so ppo_evaluate pads it to 3
+    assert [bucket_size(n, 1) for n in (1, 2, 3, 13)] == [1, 3, 3, 13]
+    assert [bucket_size(n) for n in (1, 2, 9, 25)] == [8, 8, 16, 32]
 
 
 def test_bad_worker_counts_and_pool_with_mesh_are_refused():

@@ -163,8 +163,15 @@ class Evaluation:
 
 
 def bucket_size(n: int, multiple: int = 8) -> int:
-    """Round a batch up so a few shapes serve every generation (each shape compiles once)."""
-    return max(multiple, -(-n // multiple) * multiple)
+    """Round a batch up so a few shapes serve every generation (each shape compiles once).
+
+    A batch of exactly 2 members is never returned: XLA-CPU compiles the per-member float32 network maths
+    of a 2-member batch differently. With MISCO's PPO settings, batches of 1, 5, 7, 12, 13 and 25 sampled
+    Walker bodies gave each body the same result bit for bit, and so did 3 against 8 and 13 against 16;
+    2 did not. That is measured, not guaranteed for other shapes (tests/test_ppo.py's tiny rollouts agree
+    only to ~1e-6), which is why runs pad to multiples of 8, where it was measured first."""
+    size = max(multiple, -(-n // multiple) * multiple)
+    return 3 if size == 2 else size
 
 
 def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *, mesh=None, progress=None,
@@ -182,9 +189,9 @@ def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *
     n = len(bodies)
     if n == 0:
         return Evaluation(np.zeros(0), np.zeros(0, bool), lambda i: {})
-    # Each device's share is a multiple of 8 members: XLA-CPU then vectorises the per-member float32
-    # network maths the same way at any batch size, so a body's result does not depend on how many others
-    # share its batch or device (measured bit-identical at 8, 16 and 32 members; at 2 it differs).
+    # A body's result does not depend on how many others share its batch or device, except in a batch of
+    # exactly 2 (see bucket_size). The default multiple of 8 also lets generations of varying size share
+    # a few compiled programs; pad_multiple=1 trains exactly the bodies given (a fixed population).
     multiple = pad_multiple * (int(mesh.devices.size) if mesh is not None else 1)
     padded = np.concatenate([bodies, np.repeat(bodies[:1], bucket_size(n, multiple) - n, axis=0)])
     env = misco_jax.make(task)
@@ -203,19 +210,23 @@ def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *
     return Evaluation(fitness, overflow, export)
 
 
-def evaluate_in_pool(pool, task_bodies: dict, ppo: PPOConfig, seed: int, progress=None) -> dict:
+def evaluate_in_pool(pool, task_bodies: dict, ppo: PPOConfig, seed: int, progress=None, *,
+                     pad_multiple: int = 8) -> dict:
     """Every task's bodies trained by a workers.WorkerPool, each task cut into about one job per worker.
 
+    Jobs are multiples of `pad_multiple` bodies (the last one padded), as ppo_evaluate pads them: 8 lets
+    generations of varying size reuse compiled programs; 1 splits a fixed population evenly with no
+    padding (25 bodies on 2 workers: 13 + 12 rather than 16 + 9 padded to 16). Results are the same.
     Returns {task: (Evaluation, seconds)}, seconds being the summed training time of the task's jobs."""
     from misco_jax.algorithms.workers import chunk_sizes
     jobs, owner = [], []
     for task, bodies in task_bodies.items():
         start = 0
-        for size in chunk_sizes(len(bodies), pool.workers):
+        for size in chunk_sizes(len(bodies), pool.workers, pad_multiple):
             jobs.append((task, bodies[start:start + size], size / len(bodies)))
             owner.append(task)
             start += size
-    results = pool.evaluate(jobs, ppo, seed, progress=progress)
+    results = pool.evaluate(jobs, ppo, seed, progress=progress, pad_multiple=pad_multiple)
     out = {}
     for task, bodies in task_bodies.items():
         parts = [r for r, t in zip(results, owner) if t == task]

@@ -5,8 +5,8 @@ used ~1.3 cores, a second program on a second host device in the same process ra
 processes each training a population ran side by side at nearly full speed (see DEVELOPERS.md). A
 `WorkerPool` therefore starts `workers` spawned processes, each with its own JAX, and hands them
 `(task, bodies)` jobs. A job runs `base.ppo_evaluate`, the very program the parent would run for the same
-bodies, so a body's fitness and controller do not depend on the number of workers (each job's batch is
-a multiple of 8 members; see `base.ppo_evaluate`).
+bodies, so a body's fitness and controller do not depend on the number of workers (a body's result does not
+depend on its batch; see `base.bucket_size`).
 
 Workers share the parent's persistent compilation cache, report training progress through a queue, and
 exit on their own when the parent process dies (a run killed with SIGKILL leaves no orphans behind)."""
@@ -60,13 +60,13 @@ def _worker_init(parent_pid: int, cache_dir: str | None, min_compile_secs: float
         jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_secs)
 
 
-def _run_job(task: str, bodies: np.ndarray, ppo, ppo_seed: int, share: float) -> dict:
+def _run_job(task: str, bodies: np.ndarray, ppo, ppo_seed: int, share: float, pad_multiple: int) -> dict:
     def progress(n, _state):
         if _PROGRESS_QUEUE is not None:
             _PROGRESS_QUEUE.put(n * share)
 
     t0 = time.perf_counter()
-    ev = ppo_evaluate(task, bodies, ppo, ppo_seed, progress=progress)
+    ev = ppo_evaluate(task, bodies, ppo, ppo_seed, progress=progress, pad_multiple=pad_multiple)
     return {"fitness": ev.fitness, "contact_overflow": ev.contact_overflow,
             "controllers": [ev.export(i) for i in range(len(bodies))], "seconds": time.perf_counter() - t0}
 
@@ -76,7 +76,7 @@ def chunk_sizes(n: int, workers: int, multiple: int = 8) -> list[int]:
     about one job per worker, so that a large population keeps every worker busy."""
     if n <= 0:
         return []
-    size = bucket_size(-(-n // max(workers, 1)), multiple)
+    size = -(-(-(-n // max(workers, 1))) // multiple) * multiple
     out = [size] * (n // size)
     return out + ([n % size] if n % size else [])
 
@@ -98,15 +98,16 @@ class WorkerPool:
             max_workers=workers, mp_context=context, initializer=_worker_init,
             initargs=(os.getpid(), cache_dir, min_secs, self._progress))
 
-    def evaluate(self, jobs, ppo, ppo_seed: int, progress=None) -> list[dict]:
+    def evaluate(self, jobs, ppo, ppo_seed: int, progress=None, pad_multiple: int = 8) -> list[dict]:
         """Train every job, a list of (task, bodies, share) with share the fraction of the task's bodies it
-        holds (for progress: a task's bar advances by num_updates in all). Jobs start longest first, by body
+        holds (for progress: a task's bar advances by num_updates in all); each job is padded to a multiple
+        of `pad_multiple` bodies (base.ppo_evaluate). Jobs start longest first, by body
         count and each task's cost per body in earlier calls (results never depend on the order). Returns,
         in job order, dicts with fitness (n,), contact_overflow (n,), controllers (n npz dicts,
         rl.controller layout) and seconds."""
         order = sorted(range(len(jobs)), key=lambda j: -self._expected_seconds(jobs[j][0], len(jobs[j][1])))
         pending = {self._executor.submit(_run_job, jobs[j][0], np.asarray(jobs[j][1]), ppo, ppo_seed,
-                                         jobs[j][2]): j for j in order}
+                                         jobs[j][2], pad_multiple): j for j in order}
         results: dict[int, dict] = {}
         try:
             while pending:
