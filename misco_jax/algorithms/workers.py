@@ -76,7 +76,8 @@ def chunk_sizes(n: int, workers: int, multiple: int = 8) -> list[int]:
     about one job per worker, so that a large population keeps every worker busy."""
     if n <= 0:
         return []
-    size = -(-(-(-n // max(workers, 1))) // multiple) * multiple
+    per_worker = -(-n // max(workers, 1))  # ceil(n / workers)
+    size = -(-per_worker // multiple) * multiple
     out = [size] * (n // size)
     return out + ([n % size] if n % size else [])
 
