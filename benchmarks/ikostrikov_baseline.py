@@ -64,8 +64,8 @@ class MiscoEnv:
 
         self.env = make(task)
         self.params = self.env.make_params(np.asarray(body))
-        self.n_obs = int(np.sum(np.asarray(self.env.obs_mask(self.params))))
-        self.n_act = int(np.sum(np.asarray(self.env.action_mask(self.params))))
+        # the padded observation has gaps (x and y blocks are each padded), so select by the mask
+        self.obs_mask = np.asarray(self.env.obs_mask(self.params))
         self._reset = jax.jit(self.env.reset)
         self._step = jax.jit(self.env.step_no_reset)
         self._jnp, self._key = jnp, jax.random.PRNGKey(0)
@@ -74,14 +74,13 @@ class MiscoEnv:
     def reset(self):
         obs, self.state = self._reset(self._key, self.params)
         self.t = 0
-        return np.asarray(obs)[: self.n_obs]
+        return np.asarray(obs)[self.obs_mask]
 
     def step(self, action):
-        a = np.ones(int(self.env.action_mask(self.params).shape[0]))
-        a[: self.n_act] = np.clip(np.asarray(action, np.float64) + 1.0, 0.6, 1.6)
+        a = self.env.pad_action(np.clip(np.asarray(action, np.float64) + 1.0, 0.6, 1.6), self.params)
         obs, self.state, r, term, _ = self._step(self.state, self._jnp.asarray(a), self.params)
         self.t += 1
-        return np.asarray(obs)[: self.n_obs], float(r), bool(term) or self.t >= self.env.max_steps
+        return np.asarray(obs)[self.obs_mask], float(r), bool(term) or self.t >= self.env.max_steps
 
 
 def _policy(n_obs, n_act):
