@@ -101,3 +101,16 @@ def test_rigid_clamp_waves_equal_the_sequential_loop():
     waves = np.asarray(physics._rigid_clamp(jnp.asarray(pos), params.body))
     np.testing.assert_allclose(waves[: topo.n_points], seq[: topo.n_points], rtol=0, atol=1e-15)
     assert rigid_waves(topo.rigid_items).max() + 1 == int(params.body.n_waves)
+
+
+def test_compact_returns_the_first_true_indices_in_order():
+    rng = np.random.default_rng(3)
+    cases = [(700, 96, 0.12), (700, 96, 0.5), (768, 48, 0.03), (37, 64, 0.6), (64, 10, 0.0), (33, 40, 1.0)]
+    for n, size, p in cases:
+        masks = rng.random((6, n)) < p
+        idx, count = jax.jit(jax.vmap(lambda m: physics.compact(m, size)))(jnp.asarray(masks))
+        for m, got, k in zip(masks, np.asarray(idx), np.asarray(count)):
+            want = np.flatnonzero(m)[:size]
+            assert k == m.sum()  # the true count, also past the capacity (the overflow test reads it)
+            np.testing.assert_array_equal(got[:len(want)], want)
+            assert np.all(got[len(want):] == 0)
