@@ -6,7 +6,12 @@ One env step is 30 substeps. Every env in the batch runs the same body (or --bod
 random actions in [0.6, 1.6] drawn from a fixed seed inside the compiled loop. Compile time is
 measured separately and not counted in the rate; at least --steps env steps are timed after a
 warm-up call. With --json the last line on stdout is one JSON object. Results are also merged into
-benchmarks/results/sim_throughput.json (keyed by machine, task, batch, precision and processes).
+benchmarks/results/sim_throughput.json (keyed by machine, task, batch, precision, devices and processes).
+
+--devices N (default: one per core) splits the batch over N XLA host devices of this one process
+(`misco_jax.sharding.shard_batch`): one compiled program, a slice of the batch per device, run side by
+side, each env's result the same as on one device. The script asks XLA for one host device per core
+before JAX starts, unless XLA_FLAGS already sets --xla_force_host_platform_device_count.
 
 --processes N splits the batch over N spawned processes (one XLA-CPU program each; on a CPU one
 program keeps about one core busy), timed side by side: the rate is every process's env steps over
@@ -22,6 +27,9 @@ import sys
 import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
+                               + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
 
 import misco_jax  # noqa: E402  (sets the XLA flags before JAX starts)
 import jax  # noqa: E402
@@ -29,12 +37,14 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.common import machine_name, write_result  # noqa: E402
+from misco_jax.sharding import shard_batch  # noqa: E402
 
 DEFAULT_BODY = [[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]]
 
 
 def make_runner(env, steps_per_call: int):
-    """One compiled program: `steps_per_call` vmapped env steps with auto-reset, reward summed in-scan."""
+    """One compiled program: `steps_per_call` vmapped env steps with auto-reset, each env's reward summed
+    in-scan (per env, so that a batch split over devices needs no exchange between them)."""
     step = jax.vmap(env.step, in_axes=(0, 0, 0, env.batch_axes()))
     mask_fn = jax.vmap(env.action_mask, in_axes=(env.batch_axes(),))
 
@@ -48,23 +58,28 @@ def make_runner(env, steps_per_call: int):
             actions = jax.random.uniform(k_act, mask.shape, env.dtype, 0.6, 1.6)
             actions = jnp.where(mask, actions, 1.0)
             _, states, reward, _, _, _ = step(jax.random.split(k_step, batch), states, actions, params)
-            return (key, states, total + reward.sum()), None
+            return (key, states, total + reward), None
 
-        (key, states, total), _ = jax.lax.scan(one, (key, states, jnp.zeros((), env.dtype)), None,
-                                               length=steps_per_call)
+        total = jnp.zeros(mask.shape[0], env.dtype)
+        (key, states, total), _ = jax.lax.scan(one, (key, states, total), None, length=steps_per_call)
         return key, states, total
 
     return jax.jit(run, donate_argnums=(1,))
 
 
-def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, seed: int):
-    """Compile the batched rollout; returns (compile seconds, a function timing one measurement)."""
+def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, seed: int, devices: int = 1):
+    """Compile the batched rollout, split over `devices` host devices; returns (compile seconds, a
+    function timing one measurement, env steps per measurement)."""
     env = misco_jax.make(task, precision=precision)
     body_list = [bodies[i % len(bodies)] for i in range(batch)]
     params = env.make_batch_params(body_list)
     key = jax.random.PRNGKey(seed)
     reset = jax.jit(jax.vmap(env.reset, in_axes=(0, env.batch_axes())))
     _, states = reset(jax.random.split(key, batch), params)
+    if devices > 1:
+        local = jax.local_devices()[:devices]
+        states, params = shard_batch(states, 0, local), shard_batch(params, env.batch_axes(), local)
+        key = shard_batch(key, None, local)
     per_call = 50
     calls = max(1, -(-steps // per_call))
     runner = make_runner(env, per_call)
@@ -164,6 +179,9 @@ def main(argv=None) -> dict:
                     help="alternating measurements of misco-jax and EvoGym; medians are reported")
     ap.add_argument("--processes", type=int, default=1,
                     help="split each batch over this many processes, timed side by side (default 1)")
+    ap.add_argument("--devices", type=int, default=None,
+                    help="split each batch over this many devices of this process (default: every local device, "
+                         "one per core on a CPU; 1 with --processes)")
     ap.add_argument("--no-evogym", action="store_true", help="skip the EvoGym comparison")
     ap.add_argument("--no-record", action="store_true", help="do not write benchmarks/results/")
     ap.add_argument("--json", action="store_true")
@@ -172,6 +190,14 @@ def main(argv=None) -> dict:
         ap.error("--steps, --repeats, --processes and --batch must be positive")
     if any(b < a.processes for b in a.batch):
         ap.error("every --batch must hold at least one env per process")
+    if a.devices is None:
+        a.devices = len(jax.local_devices()) if a.processes == 1 else 1
+    if a.devices <= 0 or a.devices > len(jax.local_devices()):
+        ap.error(f"--devices must be between 1 and {len(jax.local_devices())} (the local devices)")
+    if a.devices > 1 and a.processes > 1:
+        ap.error("--devices and --processes cannot both be above 1")
+    if any(b % a.devices for b in a.batch):
+        ap.error(f"every --batch must be a multiple of --devices ({a.devices})")
     bodies = [DEFAULT_BODY]
     if a.bodies:
         text = open(a.bodies).read() if os.path.isfile(a.bodies) else a.bodies
@@ -183,7 +209,8 @@ def main(argv=None) -> dict:
         evogym = None if a.no_evogym else prepare_evogym(task, bodies[0], 500, a.seed)
         for batch in a.batch:
             if a.processes == 1:
-                compile_s, measure, timed = prepare_misco(task, batch, a.precision, bodies, a.steps, a.seed)
+                compile_s, measure, timed = prepare_misco(task, batch, a.precision, bodies, a.steps, a.seed,
+                                                          a.devices)
             else:
                 compile_s, measure, timed = prepare_processes(task, batch, a.precision, bodies, a.steps, a.seed,
                                                               a.processes)
@@ -195,7 +222,8 @@ def main(argv=None) -> dict:
             if hasattr(measure, "close"):
                 measure.close()
             row = {"task": task, "batch": batch, "precision": a.precision, "device": jax.devices()[0].platform,
-                   "machine": machine_name(), "fma": fma, "processes": a.processes, "env_steps_per_s": statistics.median(ours),
+                   "machine": machine_name(), "fma": fma, "devices": a.devices,
+                   "processes": a.processes, "env_steps_per_s": statistics.median(ours),
                    "compile_s": compile_s, "timed_env_steps_per_repeat": timed, "repeats": a.repeats,
                    "env_steps_per_s_all": ours}
             if theirs:
@@ -203,13 +231,13 @@ def main(argv=None) -> dict:
                 row["evogym_env_steps_per_s_all"] = theirs
                 row["ratio"] = row["env_steps_per_s"] / row["evogym_env_steps_per_s"]
             rows.append(row)
-            print(f"{task:18s} batch {batch:6d} {a.precision} x{a.processes} process(es): {row['env_steps_per_s']:10.0f} env steps/s "
+            print(f"{task:18s} batch {batch:6d} {a.precision} {a.devices} device(s) x{a.processes} process(es): {row['env_steps_per_s']:10.0f} env steps/s "
                   f"(compile {compile_s:.1f} s)"
                   + (f", EvoGym {row['evogym_env_steps_per_s']:.0f}/s, ratio {row['ratio']:.2f}" if theirs else ""),
                   file=sys.stderr, flush=True)
             if not a.no_record:
                 write_result("sim_throughput", row, key=("machine", "task", "batch", "precision", "device", "fma",
-                                                          "processes"))
+                                                          "devices", "processes"))
     out = rows[0] if len(rows) == 1 else {"rows": rows, **rows[-1]}
     if a.json:
         print(json.dumps(out))

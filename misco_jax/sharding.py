@@ -1,5 +1,5 @@
-"""The devices a body population is split over (one mesh axis 'bodies', on one host or, with jax.distributed,
-many), and fetching results that may live on other processes."""
+"""The devices a body population or an env batch is split over (one mesh axis, on one host or, with
+jax.distributed, many), and fetching results that may live on other processes."""
 from __future__ import annotations
 
 import jax
@@ -19,3 +19,31 @@ def to_host(x) -> np.ndarray:
         from jax.experimental import multihost_utils
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return np.asarray(x)
+
+
+def shard_batch(tree, axes=0, devices=None):
+    """Place a batched pytree on `devices` (default: every local device), split along its batch axis.
+
+    `axes` is 0 or None, or a prefix pytree of them (as `Env.batch_axes()` is for `EnvParams`): leaves
+    under 0 are split along their leading axis, leaves under None are copied whole to every device. A
+    program jitted over the result then runs one slice of the batch per device, side by side; on a
+    CPU that is how one process uses more than one core (XLA_FLAGS=--xla_force_host_platform_device_count=N
+    before JAX starts gives N host devices). Each env's result is the same as on one device."""
+    devices = jax.local_devices() if devices is None else list(devices)
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
+    whole = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+
+    def place(axis, subtree):
+        if axis not in (0, None):
+            raise ValueError(f"shard_batch: batch axes must be 0 or None, got {axis!r}")
+
+        def put(x):
+            if axis == 0 and (np.ndim(x) == 0 or np.shape(x)[0] % len(devices)):
+                raise ValueError(f"shard_batch: a batch of {np.shape(x)[:1] or 'a scalar'} does not split evenly "
+                                 f"over {len(devices)} devices; use a batch that is a multiple of {len(devices)}")
+            return jax.device_put(x, split if axis == 0 else whole)
+
+        return jax.tree.map(put, subtree)
+
+    return jax.tree.map(place, axes, tree, is_leaf=lambda x: x is None)
