@@ -60,8 +60,8 @@ def main(argv=None):
         for k, v in patch.items():
             setattr(physics, k, v)
         try:
-            _, measure, _ = prepare_misco(a.task, a.batch, "float64", bodies, a.steps, 0)
-            rows[name] = statistics.median(measure() for _ in range(a.repeats))
+            _, measure, timed = prepare_misco(a.task, a.batch, "float64", bodies, a.steps, 0)
+            rows[name] = timed / statistics.median(measure() for _ in range(a.repeats))
         finally:
             for k, v in saved.items():
                 setattr(physics, k, v)

@@ -138,7 +138,6 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     pm = pos.shape[0]
     cd = body.cell_points.shape[0]
     t_points = terrain.points[layout].astype(dtype)
-    all_vel = jnp.concatenate([fd_vel, jnp.zeros_like(t_points)])
     all_cells = jnp.concatenate([body.cell_points, terrain.cell_points + pm])
     all_sides = jnp.concatenate([body.cell_side_surface, terrain.cell_side_surface])
 
@@ -261,7 +260,10 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     n = nvec / jnp.where(nlen > 0, nlen, 1.0)
     normal = (n * CONTACT_K) * (CONTACT_OFFSET + depth)[:, None]
     n_mag = jnp.sqrt(normal[:, 0] * normal[:, 0] + normal[:, 1] * normal[:, 1])
-    u_p, u_a, u_b = all_vel[pid], all_vel[a_id], all_vel[b_id]
+    def mobile_vel(ids):  # terrain points (ids >= pm) do not move
+        return jnp.where((ids < pm)[:, None], fd_vel[jnp.minimum(ids, pm - 1)], 0.0)
+
+    u_p, u_a, u_b = mobile_vel(pid), mobile_vel(a_id), mobile_vel(b_id)
 
     def along_n(u):
         return (n[:, 0] * u[:, 0] + n[:, 1] * u[:, 1])[:, None]
