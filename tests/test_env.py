@@ -7,6 +7,7 @@ import pytest
 
 import misco_jax
 from misco_jax.sim.body import sample_robot
+from misco_jax.sim.scene import Capacity
 
 TASK = "Carrier-v0"  # has a box, so moving objects beyond the robot are exercised too
 
@@ -22,8 +23,8 @@ def bodies():
     return [sample_robot(rng) for _ in range(25)]
 
 
-def _rollout(env, params, steps, seed=0, batched=False):
-    """Jitted open-loop rollout with fixed pseudo-random actions; returns final positions and rewards."""
+def _rollout_fn(env, steps, seed=0):
+    """An open-loop rollout with fixed pseudo-random actions: params -> (final positions, return)."""
     def run(params):
         key = jax.random.PRNGKey(seed)
         obs, state = env.reset(key, params)
@@ -36,6 +37,12 @@ def _rollout(env, params, steps, seed=0, batched=False):
 
         (state, total), _ = jax.lax.scan(one, (state, 0.0), jax.random.split(key, steps))
         return state.sim.pos, total
+    return run
+
+
+def _rollout(env, params, steps, seed=0, batched=False):
+    """Jitted open-loop rollout with fixed pseudo-random actions; returns final positions and rewards."""
+    run = _rollout_fn(env, steps, seed)
     if batched:
         return jax.jit(jax.vmap(run, in_axes=(env.batch_axes(),)))(params)
     return jax.jit(run)(params)
@@ -47,6 +54,24 @@ def test_vmap_equals_one_at_a_time(env, bodies):
         pos, ret = _rollout(env, env.make_params(body), 50)
         np.testing.assert_allclose(pos_b[i], pos, rtol=0, atol=1e-9)
         np.testing.assert_allclose(ret_b[i], ret, rtol=0, atol=1e-9)
+
+
+def test_contact_buffer_tiers_change_speed_not_results(env, bodies):
+    """The fast contact buffers fall back to full capacity for a whole batch when any env overflows
+    them; a fast tier that nearly always overflows, no fast tier, and the default give the same bits,
+    also under a nested vmap (the population x envs layout of PPO)."""
+    params = env.make_batch_params(bodies[:8])
+    want = _rollout(env, params, 30, batched=True)
+    for capacity in (Capacity(fast_pairs=8, fast_contacts=2), Capacity(fast_pairs=192, fast_contacts=48)):
+        other = misco_jax.make(TASK, capacity=capacity)
+        for got, ref in zip(_rollout(other, other.make_batch_params(bodies[:8]), 30, batched=True), want):
+            np.testing.assert_array_equal(got, ref)
+    axes = env.batch_axes()
+    grouped = jax.tree.map(lambda ax, sub: sub if ax is None else jax.tree.map(
+        lambda x: x.reshape((2, 4) + x.shape[1:]), sub), axes, params, is_leaf=lambda x: x is None)
+    nested = jax.jit(jax.vmap(jax.vmap(_rollout_fn(env, 30), in_axes=(axes,)), in_axes=(axes,)))
+    for got, ref in zip(nested(grouped), want):
+        np.testing.assert_array_equal(np.asarray(got).reshape(ref.shape), ref)
 
 
 def test_new_body_does_not_recompile(env, bodies):

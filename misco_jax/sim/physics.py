@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax import custom_batching
 import numpy as np
 from flax import struct
 
@@ -130,62 +131,25 @@ def compact(mask: jnp.ndarray, size: int):
     return jnp.where(slot < total, word * 32 + bit, 0), total
 
 
-def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
-                   capacity: Capacity):
-    """Object-contact forces on the moving points, the moving cells' box-overlap matrix (for the
-    instability check) and a flag raised when a contact buffer overflowed."""
-    dtype = pos.dtype
-    pm = pos.shape[0]
-    cd = body.cell_points.shape[0]
-    t_points = terrain.points[layout].astype(dtype)
-    all_cells = jnp.concatenate([body.cell_points, terrain.cell_points + pm])
-    all_sides = jnp.concatenate([body.cell_side_surface, terrain.cell_side_surface])
-
-    corners = pos[body.cell_points]  # (Cd, 4, 2)
-    # every cell's corner positions, gathered once: pairs then copy a cell's 4 corners in one slice
-    cell_corners = jnp.concatenate([corners, t_points[terrain.cell_points]])
-    lo, hi = corners.min(axis=1), corners.max(axis=1)
-    surf = body.cell_surface
-    # Each mask below ends in a reduction over every condition: XLA-CPU cannot fuse a reduction into
-    # its consumers, so the mask is computed once, rather than re-fused (and recomputed) into each of
-    # the ~10 levels of the compaction's prefix scan (optimisation barriers are dropped on CPU).
-    box = (lo[:, None, :] <= hi[None, :, :]) & (hi[:, None, :] >= lo[None, :, :])
-    overlap = jnp.all(jnp.concatenate([box, (surf[:, None] & surf[None, :])[..., None]], axis=-1), axis=-1)
+def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, fd_vel, *, n_dd: int, win: int, cr: int,
+                  pairs: int, contacts: int):
+    """Forces from the first pairs / 2 unordered candidate pairs and their first `contacts` corner hits,
+    and whether either buffer was too small (model §4; `contact_forces` builds the inputs). With
+    buffers large enough for every pair and hit, the forces are the same bits whatever the buffer
+    sizes: the kept entries and their order do not depend on them, and empty slots add exact zeros."""
+    dtype, pm, cd = fd_vel.dtype, fd_vel.shape[0], sid.shape[0]
+    n_ds = candidates.shape[0] - n_dd
     iu, ju = np.triu_indices(cd, k=1)
-    dd_mask = overlap.reshape(-1)[jnp.asarray(iu * cd + ju, dtype=jnp.int32)]  # unordered pairs i < j
-
-    # moving cell against terrain: a window of world voxels around each moving cell (model §4.9)
-    win = capacity.window
-    cell_lo = jnp.floor(exact_div(lo, 0.1)).astype(jnp.int32)
-    anchor = cell_lo - 1  # (Cd, 2)
-    offs = jnp.arange(win, dtype=jnp.int32)
-    gx = anchor[:, 0, None, None] + offs[None, None, :]  # (Cd, 1, win)
-    gy = anchor[:, 1, None, None] + offs[None, :, None]  # (Cd, win, 1)
-    occ = terrain.occupancy[layout]
-    gh, gw = occ.shape
-    inside = (gx >= 0) & (gx < gw) & (gy >= 0) & (gy < gh)
-    sid = jnp.where(inside, occ[jnp.clip(gy, 0, gh - 1), jnp.clip(gx, 0, gw - 1)], -1).reshape(cd, -1)
-    sidc = jnp.maximum(sid, 0)
-    t_lo, t_hi = terrain.cell_lo[layout].astype(dtype)[sidc], terrain.cell_hi[layout].astype(dtype)[sidc]
-    t_box = (lo[:, None] <= t_hi) & (hi[:, None] >= t_lo)
-    ds_overlap = jnp.all(jnp.concatenate([t_box, ((sid >= 0) & surf[:, None])[..., None]], axis=-1), axis=-1)
-    span = jnp.floor(exact_div(hi, 0.1)).astype(jnp.int32) - cell_lo
-    window_overflow = jnp.any(surf[:, None] & (span > win - 2))
-    ds_mask = ds_overlap.reshape(-1)
-
     # overlap is symmetric, so unordered pairs are compacted ([dynamic-dynamic | dynamic-terrain])
     # and each kept pair is then used in both directions, (M, Rf) and (Rf, M)
-    n_dd = dd_mask.shape[0]
-    n_ds = ds_mask.shape[0]
-    half = capacity.pairs // 2
-    sel, n_unordered = compact(jnp.concatenate([dd_mask, ds_mask]), half)
+    half = pairs // 2
+    sel, n_unordered = compact(candidates, half)
     uvalid = jnp.arange(half) < n_unordered
     is_dd = sel < n_dd
     k_dd = jnp.clip(sel, 0, n_dd - 1)
     k_ds = jnp.clip(sel - n_dd, 0, n_ds - 1)
     first = jnp.where(is_dd, jnp.asarray(iu, dtype=jnp.int32)[k_dd], k_ds // (win * win))
     second = jnp.where(is_dd, jnp.asarray(ju, dtype=jnp.int32)[k_dd], sid.reshape(-1)[k_ds] + cd)
-    cr = capacity.cells
     same_object = is_dd & ((first < cr) == (second < cr))
     w_half = jnp.where(uvalid, jnp.where(same_object, 2.0, 1.0), 0.0).astype(dtype)
     m_cell = jnp.concatenate([first, second])
@@ -207,8 +171,8 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     halves = jnp.stack([(gamma * alpha >= 0) & (gamma * beta >= 0), (gamma * delta >= 0) & (gamma * eps >= 0)], -1)
     hit = jnp.any((pvalid[:, None] & ~shared)[..., None] & halves, axis=-1)  # (K1, 4) inside, as a reduction
 
-    hsel, n_hits = compact(hit.reshape(-1), capacity.contacts)
-    hvalid = jnp.arange(capacity.contacts) < n_hits
+    hsel, n_hits = compact(hit.reshape(-1), contacts)
+    hvalid = jnp.arange(contacts) < n_hits
     pair_idx, corner = hsel // 4, hsel % 4
     w = jnp.where(hvalid, weight[pair_idx], 0.0)
     m_p = m_pts[pair_idx]  # (K2, 4)
@@ -286,8 +250,89 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     ids = jnp.concatenate([pid, a_id, b_id])
     forces = jnp.concatenate([f_p, f_a, f_b])
     contact = jnp.zeros((pm, 2), dtype).at[ids].add(forces, mode="drop")  # terrain ids are >= pm
-    overflow = (n_pairs > capacity.pairs) | (n_hits > capacity.contacts) | window_overflow
-    return contact, overlap, overflow
+    return contact, (n_pairs > pairs) | (n_hits > contacts)
+
+
+def _two_tier_narrow_phase(static: dict, fast: tuple, full: tuple):
+    """The narrow phase over a leading batch axis: every env at the `fast` buffer sizes, then, only if
+    some env overflowed them, every env again at the `full` sizes (the same bits where the fast ones
+    sufficed). The batch-wide test makes the second pass a real branch: a vmapped `lax.cond` or
+    `while_loop` would run or carry it every substep. A new vmap axis is folded into the batch axis,
+    so nested vmaps (population x envs) share one test."""
+
+    @custom_batching.custom_vmap
+    def run(*arrays):
+        def narrow(pairs, contacts):
+            return jax.vmap(lambda *a: _narrow_phase(*a, **static, pairs=pairs, contacts=contacts))(*arrays)
+
+        contact, spilled = narrow(*fast)
+        return jax.lax.cond(jnp.any(spilled), lambda: narrow(*full), lambda: (contact, spilled))
+
+    @run.def_vmap
+    def _fold(axis_size, in_batched, *arrays):
+        arrays = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip(arrays, in_batched)]
+        out = run(*[a.reshape((-1,) + a.shape[2:]) for a in arrays])
+        out = jax.tree.map(lambda o: o.reshape((axis_size, -1) + o.shape[1:]), out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return run
+
+
+def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
+                   capacity: Capacity):
+    """Object-contact forces on the moving points, the moving cells' box-overlap matrix (for the
+    instability check) and a flag raised when a contact buffer overflowed."""
+    dtype = pos.dtype
+    pm = pos.shape[0]
+    cd = body.cell_points.shape[0]
+    t_points = terrain.points[layout].astype(dtype)
+    all_cells = jnp.concatenate([body.cell_points, terrain.cell_points + pm])
+    all_sides = jnp.concatenate([body.cell_side_surface, terrain.cell_side_surface])
+
+    corners = pos[body.cell_points]  # (Cd, 4, 2)
+    # every cell's corner positions, gathered once: pairs then copy a cell's 4 corners in one slice
+    cell_corners = jnp.concatenate([corners, t_points[terrain.cell_points]])
+    lo, hi = corners.min(axis=1), corners.max(axis=1)
+    surf = body.cell_surface
+    # Each mask below ends in a reduction over every condition: XLA-CPU cannot fuse a reduction into
+    # its consumers, so the mask is computed once, rather than re-fused (and recomputed) into each of
+    # the ~10 levels of the compaction's prefix scan (optimisation barriers are dropped on CPU).
+    box = (lo[:, None, :] <= hi[None, :, :]) & (hi[:, None, :] >= lo[None, :, :])
+    overlap = jnp.all(jnp.concatenate([box, (surf[:, None] & surf[None, :])[..., None]], axis=-1), axis=-1)
+    iu, ju = np.triu_indices(cd, k=1)
+    dd_mask = overlap.reshape(-1)[jnp.asarray(iu * cd + ju, dtype=jnp.int32)]  # unordered pairs i < j
+
+    # moving cell against terrain: a window of world voxels around each moving cell (model §4.9)
+    win = capacity.window
+    cell_lo = jnp.floor(exact_div(lo, 0.1)).astype(jnp.int32)
+    anchor = cell_lo - 1  # (Cd, 2)
+    offs = jnp.arange(win, dtype=jnp.int32)
+    gx = anchor[:, 0, None, None] + offs[None, None, :]  # (Cd, 1, win)
+    gy = anchor[:, 1, None, None] + offs[None, :, None]  # (Cd, win, 1)
+    occ = terrain.occupancy[layout]
+    gh, gw = occ.shape
+    inside = (gx >= 0) & (gx < gw) & (gy >= 0) & (gy < gh)
+    sid = jnp.where(inside, occ[jnp.clip(gy, 0, gh - 1), jnp.clip(gx, 0, gw - 1)], -1).reshape(cd, -1)
+    sidc = jnp.maximum(sid, 0)
+    t_lo, t_hi = terrain.cell_lo[layout].astype(dtype)[sidc], terrain.cell_hi[layout].astype(dtype)[sidc]
+    t_box = (lo[:, None] <= t_hi) & (hi[:, None] >= t_lo)
+    ds_overlap = jnp.all(jnp.concatenate([t_box, ((sid >= 0) & surf[:, None])[..., None]], axis=-1), axis=-1)
+    span = jnp.floor(exact_div(hi, 0.1)).astype(jnp.int32) - cell_lo
+    window_overflow = jnp.any(surf[:, None] & (span > win - 2))
+    ds_mask = ds_overlap.reshape(-1)
+
+    # Two tiers: buffers sized for the usual substep first, and full capacity only for a substep in
+    # which some env of the batch overflowed them, so that the common case pays for small buffers only.
+    static = dict(n_dd=dd_mask.shape[0], win=win, cr=capacity.cells)
+    arrays = (jnp.concatenate([dd_mask, ds_mask]), sid, cell_corners, all_cells, all_sides, fd_vel)
+    full = (capacity.pairs, capacity.contacts)
+    fast = (min(capacity.fast_pairs, capacity.pairs), min(capacity.fast_contacts, capacity.contacts))
+    if fast == full:
+        contact, spilled = _narrow_phase(*arrays, **static, pairs=full[0], contacts=full[1])
+    else:
+        contact, spilled = _two_tier_narrow_phase(static, fast, full)(*[a[None] for a in arrays])
+        contact, spilled = contact[0], spilled[0]
+    return contact, overlap, spilled | window_overflow
 
 
 def instability(overlap: jnp.ndarray, body: SimBody) -> jnp.ndarray:

@@ -21,16 +21,22 @@ class Capacity:
 
     `pairs` bounds the box-overlapping cell pairs per substep and `contacts` the corners found inside
     another cell; past either, the overflow flag of the state is raised (results are then no longer
-    exact). `window` is the side, in voxels, of the terrain lookup window around each moving cell."""
+    exact). `fast_pairs` and `fast_contacts` are the smaller buffers every substep tries first: when
+    one of them is too small for some env of the batch, that substep's narrow phase runs again with
+    `pairs` and `contacts`. The results are the same bits either way; only the time differs (set them
+    equal to `pairs` and `contacts` for a single tier). `window` is the side, in voxels, of the terrain
+    lookup window around each moving cell."""
 
     height: int = 5
     width: int = 5
     pairs: int = 192
     contacts: int = 48
     window: int = 4
+    fast_pairs: int = 128
+    fast_contacts: int = 16
 
     def __post_init__(self):
-        for f in ("height", "width", "pairs", "contacts", "window"):
+        for f in ("height", "width", "pairs", "contacts", "window", "fast_pairs", "fast_contacts"):
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or v <= 0:
                 raise ValueError(f"Capacity.{f} must be a positive integer, got {v!r}")
