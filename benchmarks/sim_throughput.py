@@ -9,8 +9,8 @@ warm-up call. With --json the last line on stdout is one JSON object. Results ar
 benchmarks/results/sim_throughput.json (keyed by machine, task, batch, precision, devices and processes).
 
 --devices N (default: one per core) splits the batch over N XLA host devices of this one process
-(`misco_jax.sharding.shard_batch`): one compiled program, a slice of the batch per device, run side by
-side, each env's result the same as on one device. The script asks XLA for one host device per core
+(`misco_jax.sharding.split_over_devices`): one compiled program, a slice of the batch per device, run
+side by side with no exchange between devices, each env's result the same as on one device. The script asks XLA for one host device per core
 before JAX starts, unless XLA_FLAGS already sets --xla_force_host_platform_device_count.
 
 --processes N splits the batch over N spawned processes (one XLA-CPU program each; on a CPU one
@@ -37,33 +37,35 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.common import machine_name, write_result  # noqa: E402
-from misco_jax.sharding import shard_batch  # noqa: E402
+from misco_jax.sharding import shard_batch, split_over_devices  # noqa: E402
 
 DEFAULT_BODY = [[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]]
 
 
-def make_runner(env, steps_per_call: int):
-    """One compiled program: `steps_per_call` vmapped env steps with auto-reset, each env's reward summed
-    in-scan (per env, so that a batch split over devices needs no exchange between them)."""
+def make_runner(env, steps_per_call: int, devices: int = 1):
+    """One compiled program: `steps_per_call` vmapped env steps with auto-reset, each env drawing its
+    actions from its own key and summing its reward in-scan; split over `devices` with
+    `split_over_devices` (each device steps its slice, the same bits as on one device)."""
     step = jax.vmap(env.step, in_axes=(0, 0, 0, env.batch_axes()))
     mask_fn = jax.vmap(env.action_mask, in_axes=(env.batch_axes(),))
+    uniform = jax.vmap(lambda k, m: jax.random.uniform(k, m.shape, env.dtype, 0.6, 1.6))
 
-    def run(key, states, params):
+    def run(keys, states, params):
         mask = mask_fn(params)
 
         def one(carry, _):
-            key, states, total = carry
-            key, k_act, k_step = jax.random.split(key, 3)
-            batch = mask.shape[0]
-            actions = jax.random.uniform(k_act, mask.shape, env.dtype, 0.6, 1.6)
-            actions = jnp.where(mask, actions, 1.0)
-            _, states, reward, _, _, _ = step(jax.random.split(k_step, batch), states, actions, params)
-            return (key, states, total + reward), None
+            keys, states, total = carry
+            split = jax.vmap(lambda k: jax.random.split(k, 3))(keys)
+            actions = jnp.where(mask, uniform(split[:, 1], mask), 1.0)
+            _, states, reward, _, _, _ = step(split[:, 2], states, actions, params)
+            return (split[:, 0], states, total + reward), None
 
         total = jnp.zeros(mask.shape[0], env.dtype)
-        (key, states, total), _ = jax.lax.scan(one, (key, states, total), None, length=steps_per_call)
-        return key, states, total
+        (keys, states, total), _ = jax.lax.scan(one, (keys, states, total), None, length=steps_per_call)
+        return keys, states, total
 
+    if devices > 1:
+        run = split_over_devices(run, (0, 0, env.batch_axes()), jax.local_devices()[:devices])
     return jax.jit(run, donate_argnums=(1,))
 
 
@@ -73,20 +75,20 @@ def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, see
     env = misco_jax.make(task, precision=precision)
     body_list = [bodies[i % len(bodies)] for i in range(batch)]
     params = env.make_batch_params(body_list)
-    key = jax.random.PRNGKey(seed)
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch)
     reset = jax.jit(jax.vmap(env.reset, in_axes=(0, env.batch_axes())))
-    _, states = reset(jax.random.split(key, batch), params)
+    _, states = reset(keys, params)
     if devices > 1:
         local = jax.local_devices()[:devices]
-        states, params = shard_batch(states, 0, local), shard_batch(params, env.batch_axes(), local)
-        key = shard_batch(key, None, local)
+        keys, states, params = shard_batch(keys, 0, local), shard_batch(states, 0, local), shard_batch(
+            params, env.batch_axes(), local)
     per_call = 50
     calls = max(1, -(-steps // per_call))
-    runner = make_runner(env, per_call)
+    runner = make_runner(env, per_call, devices)
     t0 = time.perf_counter()
-    compiled = runner.lower(key, states, params).compile()
+    compiled = runner.lower(keys, states, params).compile()
     compile_s = time.perf_counter() - t0
-    carry = list(compiled(key, states, params))  # warm-up
+    carry = list(compiled(keys, states, params))  # warm-up
     jax.block_until_ready(carry[2])
 
     def measure() -> float:

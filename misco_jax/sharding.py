@@ -28,7 +28,8 @@ def shard_batch(tree, axes=0, devices=None):
     under 0 are split along their leading axis, leaves under None are copied whole to every device. A
     program jitted over the result then runs one slice of the batch per device, side by side; on a
     CPU that is how one process uses more than one core (XLA_FLAGS=--xla_force_host_platform_device_count=N
-    before JAX starts gives N host devices). Each env's result is the same as on one device."""
+    before JAX starts gives N host devices). Each env's result is the same as on one device. For the
+    simulator, `split_over_devices` runs the slices faster than a plain jit does."""
     devices = jax.local_devices() if devices is None else list(devices)
     mesh = Mesh(np.asarray(devices), ("batch",))
     split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
@@ -47,3 +48,25 @@ def shard_batch(tree, axes=0, devices=None):
         return jax.tree.map(put, subtree)
 
     return jax.tree.map(place, axes, tree, is_leaf=lambda x: x is None)
+
+
+def split_over_devices(fn, in_axes, devices=None):
+    """`fn` (a function of batched arguments, every output batched on axis 0) run as one independent
+    slice of the batch per device: `jax.shard_map` over a 1-D mesh, no exchange between devices.
+
+    `in_axes` is a tuple with one entry per argument, each 0, None or a prefix pytree of them (as for
+    `shard_batch`). Unlike a jit over `shard_batch`ed inputs, where XLA's partitioner turns every
+    batch-wide test (the contact tier's overflow check, the rigid clamp's loop bound) into a
+    cross-device all-reduce each substep, each device here tests its own slice, so the devices never
+    wait for each other. Each env's result is the same bits (tests/test_sharding.py). Jit the result;
+    place the inputs with `shard_batch` first. The batch must split evenly over the devices."""
+    devices = jax.local_devices() if devices is None else list(devices)
+    mesh = Mesh(np.asarray(devices), ("batch",))
+    spec = jax.sharding.PartitionSpec
+
+    def specs(axes):
+        return jax.tree.map(lambda a: spec("batch") if a == 0 else spec(), axes, is_leaf=lambda x: x is None)
+
+    # the simulator's scans start from unbatched flags, which shard_map's replication check rejects
+    return jax.shard_map(fn, mesh=mesh, in_specs=tuple(specs(a) for a in in_axes), out_specs=spec("batch"),
+                         check_vma=False)

@@ -1,4 +1,5 @@
-"""An env batch split over host devices with shard_batch: the same result per env as on one device."""
+"""An env batch split over host devices (shard_batch with a jit, or split_over_devices): the same result
+per env as on one device."""
 import os
 import subprocess
 import sys
@@ -8,7 +9,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCRIPT = r"""
 import numpy as np, jax, jax.numpy as jnp
 import misco_jax
-from misco_jax.sharding import shard_batch
+from misco_jax.sharding import shard_batch, split_over_devices
 from misco_jax.sim.body import sample_robot
 
 assert len(jax.local_devices()) == 2
@@ -17,27 +18,31 @@ rng = np.random.default_rng(0)
 bodies = [sample_robot(rng) for _ in range(6)]
 params = env.make_batch_params(bodies)
 keys = jax.random.split(jax.random.PRNGKey(1), 6)
-mask = jax.vmap(env.action_mask, in_axes=(env.batch_axes(),))(params)
 step = jax.vmap(env.step, in_axes=(0, 0, 0, env.batch_axes()))
 
-@jax.jit
-def rollout(keys, params):
+def rollout(keys, params):  # each env draws its actions from its own key, so slices are independent
     _, states = jax.vmap(env.reset, in_axes=(0, env.batch_axes()))(keys, params)
-    def one(carry, k):
+    mask = jax.vmap(env.action_mask, in_axes=(env.batch_axes(),))(params)
+    def one(carry, t):
         states, keys = carry
-        actions = jnp.where(mask, jax.random.uniform(jax.random.fold_in(k, 0), mask.shape, env.dtype, 0.6, 1.6), 1.0)
+        actions = jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, t), mask.shape[1:], env.dtype,
+                                                        0.6, 1.6))(keys)
+        actions = jnp.where(mask, actions, 1.0)
         keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, 1)
         _, states, reward, terminated, truncated, _ = step(keys, states, actions, params)
         return (states, keys), reward
-    (states, _), rewards = jax.lax.scan(one, (states, keys), jax.random.split(jax.random.PRNGKey(2), 40))
-    return states.sim.pos, rewards
+    (states, _), rewards = jax.lax.scan(one, (states, keys), jnp.arange(40))
+    return states.sim.pos, rewards.T
 
-one = jax.tree.map(np.asarray, rollout(keys, params))
+one = jax.tree.map(np.asarray, jax.jit(rollout)(keys, params))
 sharded_params = shard_batch(params, env.batch_axes())
 assert len(sharded_params.body.point_mask.sharding.device_set) == 2
-two = jax.tree.map(np.asarray, rollout(shard_batch(keys), sharded_params))
-for a, b in zip(one, two):
+two = jax.tree.map(np.asarray, jax.jit(rollout)(shard_batch(keys), sharded_params))
+split = jax.jit(split_over_devices(rollout, (0, env.batch_axes())))
+three = jax.tree.map(np.asarray, split(shard_batch(keys), sharded_params))
+for a, b, c in zip(one, two, three):
     np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(a, c)
 try:
     shard_batch(keys[:5])
 except ValueError as e:
@@ -49,6 +54,7 @@ print("OK")
 
 
 def test_a_batch_split_over_two_devices_matches_one_device(cli_env):
+    """Catcher-v0 (a box, per-env layouts, shared terrain), 6 sampled bodies, 40 steps."""
     env = dict(cli_env)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
     proc = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True,
