@@ -10,8 +10,9 @@ benchmarks/results/sim_throughput.json (keyed by machine, task, batch, precision
 
 --devices N (default: one per core) splits the batch over N XLA host devices of this one process
 (`misco_jax.sharding.split_over_devices`): one compiled program, a slice of the batch per device, run
-side by side with no exchange between devices, each env's result the same as on one device. The script asks XLA for one host device per core
-before JAX starts, unless XLA_FLAGS already sets --xla_force_host_platform_device_count.
+side by side with no exchange between devices, each env's result the same as on one device. The
+script asks XLA for one host device per core before JAX starts, unless XLA_FLAGS already sets
+--xla_force_host_platform_device_count. Each env draws its actions from its own key.
 
 --processes N splits the batch over N spawned processes (one XLA-CPU program each; on a CPU one
 program keeps about one core busy), timed side by side: the rate is every process's env steps over

@@ -9,8 +9,11 @@ from jax.sharding import Mesh
 
 def body_mesh(devices=None) -> Mesh:
     """A 1-D mesh named 'bodies' over `devices` (default: every device of every process)."""
-    devices = jax.devices() if devices is None else list(devices)
-    return Mesh(np.asarray(devices), ("bodies",))
+    return _mesh(jax.devices() if devices is None else devices, "bodies")
+
+
+def _mesh(devices, axis: str) -> Mesh:
+    return Mesh(np.asarray(list(devices)), (axis,))
 
 
 def to_host(x) -> np.ndarray:
@@ -31,7 +34,7 @@ def shard_batch(tree, axes=0, devices=None):
     before JAX starts gives N host devices). Each env's result is the same as on one device. For the
     simulator, `split_over_devices` runs the slices faster than a plain jit does."""
     devices = jax.local_devices() if devices is None else list(devices)
-    mesh = Mesh(np.asarray(devices), ("batch",))
+    mesh = _mesh(devices, "batch")
     split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
     whole = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
 
@@ -60,8 +63,7 @@ def split_over_devices(fn, in_axes, devices=None):
     cross-device all-reduce each substep, each device here tests its own slice, so the devices never
     wait for each other. Each env's result is the same bits (tests/test_sharding.py). Jit the result;
     place the inputs with `shard_batch` first. The batch must split evenly over the devices."""
-    devices = jax.local_devices() if devices is None else list(devices)
-    mesh = Mesh(np.asarray(devices), ("batch",))
+    mesh = _mesh(jax.local_devices() if devices is None else devices, "batch")
     spec = jax.sharding.PartitionSpec
 
     def specs(axes):

@@ -295,8 +295,9 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     lo, hi = corners.min(axis=1), corners.max(axis=1)
     surf = body.cell_surface
     # Each mask below ends in a reduction over every condition: XLA-CPU cannot fuse a reduction into
-    # its consumers, so the mask is computed once, rather than re-fused (and recomputed) into each of
-    # the ~10 levels of the compaction's prefix scan (optimisation barriers are dropped on CPU).
+    # its consumers, so the mask is computed once rather than re-fused (and recomputed) into each
+    # consumer (optimisation barriers are dropped on CPU). It was measured with the earlier prefix-scan
+    # compaction, whose ~10 levels each re-fused the mask; not re-measured with the popcount one.
     box = (lo[:, None, :] <= hi[None, :, :]) & (hi[:, None, :] >= lo[None, :, :])
     overlap = jnp.all(jnp.concatenate([box, (surf[:, None] & surf[None, :])[..., None]], axis=-1), axis=-1)
     iu, ju = np.triu_indices(cd, k=1)
