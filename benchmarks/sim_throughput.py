@@ -207,7 +207,7 @@ def main(argv=None) -> dict:
         bodies = json.loads(text)
     tasks = list(misco_jax.TASKS) if a.task == "all" else [a.task]
     rows = []
-    fma = os.environ.get("MISCO_JAX_ALLOW_FMA", "0") == "1"
+    fma = "xla_cpu_max_isa" not in os.environ.get("XLA_FLAGS", "")  # XLA may emit FMAs (same results)
     for task in tasks:
         evogym = None if a.no_evogym else prepare_evogym(task, bodies[0], 500, a.seed)
         for batch in a.batch:

@@ -1,19 +1,16 @@
 """misco-jax: EvoGym-faithful soft-robot simulation, population PPO and MISCO co-design in JAX.
 
 Importing the package (1) enables JAX's float64 support (`jax_enable_x64`), which the simulator needs
-for EvoGym parity (networks and optimiser state stay float32 explicitly), and (2) unless
-MISCO_JAX_ALLOW_FMA=1 is set, adds `--xla_cpu_max_isa=AVX` to XLA_FLAGS before JAX starts its CPU
-backend. XLA's CPU compiler otherwise contracts a*b+c into fused multiply-adds, whose different
-rounding breaks bit-level agreement with EvoGym's C++ build; exactly aligned contacts (a body
-landing flush on a voxel boundary) then resolve differently and trajectories drift apart. (3) Unless
-XLA_FLAGS already names it, it adds `--xla_cpu_experimental_ynn_fusion_type=` (no YNNPACK fusions):
-on the small batched reductions of the simulator and PPO, XLA's YNNPACK kernels were slower than its
-own (measured in development on the 2-core CPU: about +15 % sim, +39 % population PPO; see
-DEVELOPERS.md, "Simulator speed on XLA-CPU"). Set
-MISCO_JAX_KEEP_XLA_FLAGS=1 to leave XLA_FLAGS alone entirely."""
+for EvoGym parity (networks and optimiser state stay float32 explicitly), and (2) unless XLA_FLAGS
+already names it, adds `--xla_cpu_experimental_ynn_fusion_type=` (no YNNPACK fusions): on the small
+batched reductions of the simulator and PPO, XLA's YNNPACK kernels were slower than its own (measured
+in development on the 2-core CPU: about +15 % sim, +39 % population PPO; see DEVELOPERS.md,
+"Simulator speed on XLA-CPU"). Set MISCO_JAX_KEEP_XLA_FLAGS=1 to leave XLA_FLAGS alone entirely.
+
+It no longer caps XLA's CPU instruction set: the simulator's arithmetic gives EvoGym's bits with or
+without fused multiply-adds (`misco_jax.sim.numerics`)."""
 import os
 import sys
-import warnings
 
 
 def _backend_started() -> bool:
@@ -39,17 +36,10 @@ def _add_xla_flag(flag: str) -> None:
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + flag).strip()
 
 
-if os.environ.get("MISCO_JAX_KEEP_XLA_FLAGS", "0") != "1":
-    if os.environ.get("MISCO_JAX_ALLOW_FMA", "0") != "1" and "xla_cpu_max_isa" not in os.environ.get("XLA_FLAGS", ""):
-        if _backend_started():
-            warnings.warn("misco_jax was imported after JAX started its backend, so XLA may fuse multiply-adds "
-                          "and float64 parity with EvoGym is no longer bit-level; import misco_jax first or set "
-                          "XLA_FLAGS=--xla_cpu_max_isa=AVX", RuntimeWarning, stacklevel=2)
-        else:
-            _add_xla_flag("--xla_cpu_max_isa=AVX")
-    if ("xla_cpu_experimental_ynn_fusion_type" not in os.environ.get("XLA_FLAGS", "") and not _backend_started()
-            and _jaxlib_at_least(0, 10)):  # older XLA builds abort on a flag they do not know
-        _add_xla_flag("--xla_cpu_experimental_ynn_fusion_type=")
+if (os.environ.get("MISCO_JAX_KEEP_XLA_FLAGS", "0") != "1"
+        and "xla_cpu_experimental_ynn_fusion_type" not in os.environ.get("XLA_FLAGS", "")
+        and not _backend_started() and _jaxlib_at_least(0, 10)):  # older XLA builds abort on unknown flags
+    _add_xla_flag("--xla_cpu_experimental_ynn_fusion_type=")
 
 import jax  # noqa: E402
 

@@ -58,11 +58,13 @@ def test_vmap_equals_one_at_a_time(env, bodies):
 
 def test_contact_buffer_tiers_change_speed_not_results(env, bodies):
     """The fast contact buffers fall back to full capacity for a whole batch when any env overflows
-    them; a fast tier that nearly always overflows, no fast tier, and the default give the same bits,
-    also under a nested vmap (the population x envs layout of PPO)."""
+    them, and full capacity to the last tier (every candidate, a wider terrain window); a fast tier
+    that nearly always overflows, no fast tier, full buffers that nearly always overflow, and the
+    default give the same bits, also under a nested vmap (the population x envs layout of PPO)."""
     params = env.make_batch_params(bodies[:8])
     want = _rollout(env, params, 30, batched=True)
-    for capacity in (Capacity(fast_pairs=8, fast_contacts=2), Capacity(fast_pairs=192, fast_contacts=48)):
+    for capacity in (Capacity(fast_pairs=8, fast_contacts=2), Capacity(fast_pairs=192, fast_contacts=48),
+                     Capacity(fast_pairs=4, fast_contacts=1, pairs=8, contacts=2)):
         other = misco_jax.make(TASK, capacity=capacity)
         for got, ref in zip(_rollout(other, other.make_batch_params(bodies[:8]), 30, batched=True), want):
             np.testing.assert_array_equal(got, ref)

@@ -64,8 +64,7 @@ def test_float64_tracks_evogym_to_storage_precision(results):
         assert r["pos_short"] < 1e-6, (case, r)
         assert r["vel_short"] < 1e-5, (case, r)
         assert r["com_end"] < 1e-5, (case, r)
-        reward_tol = 3e-3 if case.startswith("Flipper") else 1e-6  # Flipper's first reward: t=0 artefact
-        assert r.get("reward", 0.0) < reward_tol, (case, r)
+        assert r.get("reward", 0.0) < 1e-6, (case, r)  # Flipper's too: its orientation is EvoGym's arithmetic
         assert r.get("pkg_short", 0.0) < 1e-6, (case, r)
 
 
@@ -73,9 +72,9 @@ def test_observations_match(results):
     for case, r in results.items():
         if "obs_reset" not in r:
             continue
-        assert r["obs_reset"] < 5e-3, (case, r)  # EvoGym's t=0 orientation artefact is allowed
-        if not case.startswith("Catcher"):  # Catcher: see test_catcher_package_orientation_wraps
-            assert r["obs_short"] < 1e-5, (case, r)
+        # EvoGym's t = 0 orientation artefact is reproduced (Eigen's summation order), so no allowance
+        assert r["obs_reset"] < 1e-6, (case, r)
+        assert r["obs_short"] < 1e-5, (case, r)
 
 
 # model §11.4: robot COM and cumulative reward after 1, 10 and 100 steps, real EvoGym 2.0.0
@@ -118,7 +117,7 @@ def test_golden_numbers(task):
     actions = 1.1 + 0.5 * np.sin(0.3 * t + np.arange(n_act)[None, :])
     kw = {"package_offset": (-6, 2)} if task == "Catcher-v0" else {}
     out = misco_jax.replay(task, GOLDEN_BODY, actions, **kw)
-    reward_tol = 2e-3 if task == "Flipper-v0" else 1e-9  # Flipper's first reward holds the t=0 artefact
+    reward_tol = 1e-9  # Flipper's first reward holds the t = 0 orientation artefact, reproduced exactly
     for (com, total), step in zip(GOLDEN[task], (1, 10, 100)):
         got_com = out["robot_pos"][step].mean(axis=1)
         np.testing.assert_allclose(got_com, com, rtol=0, atol=1e-10, err_msg=f"{task} COM after {step}")
@@ -154,3 +153,43 @@ def test_replay_stops_at_termination():
     out = misco_jax.replay("Walker-v0", [[3]], np.ones((5, 1)), start=(99, 1))
     assert len(out["reward"]) == 1 and out["terminated"][0]
     assert out["robot_pos"].shape == (2, 2, 4)
+
+
+def test_catcher_every_layout_matches_evogym():
+    """All 66 package layouts of Catcher-v0 against the real EvoGym in float64 (the package's
+    orientation of an undeformed box is decided by rounding: only EvoGym's arithmetic gives its sign).
+    tests/data/make_catcher_layouts.py recorded the data; 50 steps, one body, all layouts batched."""
+    import jax
+    import jax.numpy as jnp
+
+    ref = np.load(os.path.join(DATA, "catcher_layouts.npz"))
+    with jax.enable_x64(True):
+        env = misco_jax.make("Catcher-v0")
+        params = env.make_params(ref["body"])
+        layouts = np.array([misco_jax.envs.tasks.catcher_layout(o) for o in ref["offsets"]])
+        acts = np.ones((ref["actions"].shape[0], env.action_size))
+        acts[:, : ref["actions"].shape[1]] = ref["actions"]
+
+        @jax.jit
+        def run(layout):
+            obs0, state = env.reset_to_layout(layout, params)
+
+            def one(st, a):
+                obs, st, reward, _, _ = env.step_no_reset(st, a, params)
+                return st, (obs, reward, st.sim.pos)
+
+            _, (obs, reward, pos) = jax.lax.scan(one, state, jnp.asarray(acts))
+            return jnp.concatenate([obs0[None], obs]), reward, pos
+
+        obs, reward, pos = jax.tree.map(np.asarray, jax.vmap(run)(jnp.asarray(layouts)))
+    mask = np.asarray(env.obs_mask(params))
+    obs = obs[..., mask]
+    assert obs.shape == ref["obs"].shape
+    ort = ref["obs"][..., 6]
+    assert np.all(ort[:, -1] > 1.0)  # the box has turned: the orientation is exercised, not only at t = 0
+    assert 0 < ort[:, 0].min() and ort[:, 0].max() > 1e-3  # EvoGym's t = 0 artefact differs by layout
+    np.testing.assert_allclose(obs[..., 6], ort, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(obs, ref["obs"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(reward, ref["reward"], rtol=0, atol=1e-12)
+    pkg = np.transpose(pos[:, :, env.robot_points:], (0, 1, 3, 2))
+    np.testing.assert_allclose(pkg, ref["package_pos"][:, 1:], rtol=0, atol=1e-12)

@@ -11,6 +11,7 @@ from flax import struct
 
 from misco_jax.envs import observations as ob
 from misco_jax.envs.tasks import INSTABILITY_PENALTY, Snapshot, TaskSpec, catcher_layout, get_task
+from misco_jax.sim.numerics import mul
 from misco_jax.sim.physics import SimState, env_substeps
 from misco_jax.sim.scene import Capacity, SimBody, Terrain, build_terrain, compile_body_arrays
 
@@ -136,7 +137,7 @@ class Env:
         mask = body.point_mask[:pr]
         rpos, rvel = sim.pos[:pr], sim.vel[:pr]
         robot_com_vox = ob.com_voxels(rpos, mask)
-        robot_com = robot_com_vox * 0.1
+        robot_com = mul(robot_com_vox, 0.1)  # guarded: rewards subtract two of these (sim.numerics)
         robot_ort = ob.orientation(rpos, body.robot_init, mask) if task.robot_orientation else None
         pkg_com = pkg_vcom = pkg_ort = floor = None
         if task.has_package:

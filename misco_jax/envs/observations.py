@@ -4,7 +4,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from misco_jax.sim.physics import exact_div
+from misco_jax.sim.numerics import cross, dot2, exact_div, mul
 
 TRUNC_PI = 3.1415926  # EvoGym's orientation uses this truncated value (model §6.3)
 
@@ -25,38 +25,63 @@ def com_voxels(points: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
     """Mean of the masked points in voxel units, as EvoGym's Python helpers compute it."""
     n = jnp.maximum(mask.sum(), 1).astype(points.dtype)
     total = sequential_sum(exact_div(points, 0.1), mask)
-    return total / jnp.broadcast_to(n, total.shape)
+    return exact_div(total, n)
 
 
 def com(points: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
     """Unweighted mean of the masked points in sim units, computed like EvoGym (voxels, then back)."""
-    return com_voxels(points, mask) * 0.1
+    return mul(com_voxels(points, mask), 0.1)  # guarded: rewards subtract two of these
 
 
 def relative_positions(points, mask, center_voxels):
     """EvoGym's relpos block: all x then all y (padded slots are 0), each of length P.
 
     Computed like EvoGym: in voxel units relative to the voxel COM, then scaled back to sim units."""
-    rel = jnp.where(mask[:, None], (exact_div(points, 0.1) - center_voxels) * 0.1, 0.0)
+    rel = jnp.where(mask[:, None], mul(exact_div(points, 0.1) - center_voxels, 0.1), 0.0)
     return rel[:, 0], rel[:, 1]
 
 
+def eigen_sum(points: jnp.ndarray, n) -> jnp.ndarray:
+    """Sum of the first n rows of `points` (n >= 1, traced) in the order of Eigen 3.3.90's vectorised
+    partial reduction, which EvoGym's C++ orientation helper uses for its centre of mass
+    (evogym-tasks-suite.md §2.3): s = p0; s += (p_i + p_i+1) + (p_i+2 + p_i+3) for i = 1, 5, ... < L
+    with L = (n - 1) & ~3; then s += p_i one by one up to n - 1. At an undeformed shape (Catcher's
+    package, any body at reset) the sign of the orientation's cross sum is decided by these bits."""
+    cap = points.shape[0]
+    pad = jnp.concatenate([points, jnp.zeros((4,) + points.shape[1:], points.dtype)])
+    n = jnp.asarray(n, jnp.int32)
+    last = ((n - 1) // 4) * 4
+    total = pad[0]
+    for i in range(1, cap, 4):
+        group = (pad[i] + pad[i + 1]) + (pad[i + 2] + pad[i + 3])
+        total = jnp.where(i < last, total + group, total)
+    for j in range(3):  # the (n - 1) % 4 rows after the groups
+        k = last + 1 + j
+        total = jnp.where(k < n, total + pad[jnp.minimum(k, cap + 3)], total)
+    return total
+
+
 def orientation(points, ref_points, mask) -> jnp.ndarray:
-    """Counter-clockwise rotation estimate in [0, 2pi) relative to the reference shape (model §6.3)."""
-    n = jnp.broadcast_to(jnp.maximum(mask.sum(), 1).astype(points.dtype), (2,))
-    c_now, c_ref = sequential_sum(points, mask) / n, sequential_sum(ref_points, mask) / n
+    """Counter-clockwise rotation estimate in [0, 2pi) relative to the reference shape (model §6.3).
+
+    The real points must come first (EvoGym's point order, padding after them). Arithmetic as in
+    evogym-tasks-suite.md §2.3: the centre of mass in Eigen's reduction order, each dot product as two
+    rounded products and one addition."""
+    count = jnp.maximum(mask.sum(), 1)
+    n = count.astype(points.dtype)
+    c_now, c_ref = exact_div(eigen_sum(points, count), n), exact_div(eigen_sum(ref_points, count), n)
     r = points - c_now
     q = ref_points - c_ref
-    m = jnp.sqrt(jnp.sum(r * r, axis=-1))
-    m0 = jnp.sqrt(jnp.sum(q * q, axis=-1))
-    r_hat = r / m[:, None]  # 0/0 -> NaN for a point at the centroid, as in EvoGym
-    q_hat = q / m0[:, None]
-    cos = jnp.sum(r_hat * q_hat, axis=-1)
+    m = jnp.sqrt(dot2(r, r))
+    m0 = jnp.sqrt(dot2(q, q))
+    r_hat = exact_div(r, m[:, None])  # 0/0 -> NaN for a point at the centroid, as in EvoGym
+    q_hat = exact_div(q, m0[:, None])
+    cos = dot2(r_hat, q_hat)
     cos = jnp.where(m * m0 < 1e-7, 0.99999, cos)
     cos = jnp.where(cos > 1, 0.99999, cos)
     cos = jnp.where(cos < -1, -0.99999, cos)
-    angle = jnp.sum(jnp.where(mask, jnp.arccos(cos) * m0, 0.0)) / jnp.sum(jnp.where(mask, m0, 0.0))
-    chi = jnp.sum(jnp.where(mask, r_hat[:, 0] * q_hat[:, 1] - r_hat[:, 1] * q_hat[:, 0], 0.0))
+    angle = jnp.sum(jnp.where(mask, mul(jnp.arccos(cos), m0), 0.0)) / jnp.sum(jnp.where(mask, m0, 0.0))
+    chi = jnp.sum(jnp.where(mask, cross(r_hat, q_hat), 0.0))
     return jnp.where(chi > 0, 2 * TRUNC_PI - angle, angle)
 
 
@@ -73,7 +98,7 @@ def floor_sensor(center_voxels, terrain_points, reach: int, span: float = 5.0) -
     in_col = near[None, :] & (tx[None, :] > lo[:, None]) & (tx[None, :] < hi[:, None])
     top = jnp.max(jnp.where(in_col, ty[None, :], -jnp.inf), axis=1)
     top = jnp.where(jnp.any(in_col, axis=1), top, -span + c[1])
-    return jnp.clip(c[1] - top, 0.0, span) * 0.1
+    return mul(jnp.clip(c[1] - top, 0.0, span), 0.1)
 
 
 def upright_violation(ort):

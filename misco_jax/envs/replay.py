@@ -83,6 +83,7 @@ def replay(task, body, actions, *, start=None, package_offset=None, precision="f
         if env.task.has_package:
             result["package_pos"] = np.transpose(pos[:, env.robot_points:], (0, 2, 1))
         if outs and series("overflow", None).any():
-            raise RuntimeError("a contact buffer overflowed during the replay; results would not be exact. "
-                               "Replay again with a larger Capacity(pairs=..., contacts=...)")
+            raise RuntimeError("a cell box spanned more voxels than the contact window holds (a cell stretched "
+                               "to about four times its size); results would not be exact. Replay again with "
+                               "a larger Capacity(window=...)")
         return result

@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from misco_jax.envs import observations as ob
+from misco_jax.sim.numerics import mul
 from misco_jax.sim.scene import WorldSpec
 from misco_jax.sim.world import load_object, load_world, placed, sort_objects
 
@@ -112,15 +113,15 @@ def _downstepper(pre, post, flips):
 
 def _carrier(pre, post, flips):
     r = 0.5 * (post.pkg_com[0] - pre.pkg_com[0]) + 0.5 * _dx(pre, post)
-    r = r + jnp.where(post.pkg_com[1] < 3.0 * 0.1, 10 * (post.pkg_com[1] - pre.pkg_com[1]), 0.0)
+    r = r + jnp.where(post.pkg_com[1] < 3.0 * 0.1, mul(10.0, post.pkg_com[1] - pre.pkg_com[1]), 0.0)
     return _finish_line(r, post, flips)
 
 
 def _pusher(pre, post, flips):
     gap_pre = jnp.abs(pre.robot_com[0] - pre.pkg_com[0])
     gap_post = jnp.abs(post.robot_com[0] - post.pkg_com[0])
-    r = 0.75 * (post.pkg_com[0] - pre.pkg_com[0]) + 0.5 * _dx(pre, post) + (gap_pre - gap_post)
-    r = r + jnp.where(post.pkg_com[1] < 0.0, 10 * (post.pkg_com[1] - pre.pkg_com[1]), 0.0)
+    r = mul(0.75, post.pkg_com[0] - pre.pkg_com[0]) + 0.5 * _dx(pre, post) + (gap_pre - gap_post)
+    r = r + jnp.where(post.pkg_com[1] < 0.0, mul(10.0, post.pkg_com[1] - pre.pkg_com[1]), 0.0)
     return _finish_line(r, post, flips)
 
 
@@ -128,7 +129,7 @@ def _catcher(pre, post, flips):
     gap_pre = jnp.abs(pre.robot_com[0] - pre.pkg_com[0])
     gap_post = jnp.abs(post.robot_com[0] - post.pkg_com[0])
     r = gap_pre - gap_post
-    r = r + jnp.where(post.pkg_com[1] < 5.0 * 0.1, 10 * (post.pkg_com[1] - pre.pkg_com[1]), 0.0)
+    r = r + jnp.where(post.pkg_com[1] < 5.0 * 0.1, mul(10.0, post.pkg_com[1] - pre.pkg_com[1]), 0.0)
     return r, jnp.array(False), flips
 
 
@@ -142,15 +143,15 @@ def _platformjumper(pre, post, flips):
 
 def _flipper(pre, post, flips):
     o1, o2 = pre.robot_ort, post.robot_ort
-    f1 = 2 * np.pi * flips + o1
+    f1 = mul(2 * np.pi, flips.astype(o1.dtype)) + o1
     flips = flips - jnp.where((o1 < np.pi / 3) & (o2 > 5 * np.pi / 3), 1, 0)
     flips = flips + jnp.where((o1 > 5 * np.pi / 3) & (o2 < np.pi / 3), 1, 0)
-    f2 = 2 * np.pi * flips + o2
+    f2 = mul(2 * np.pi, flips.astype(o2.dtype)) + o2
     return f2 - f1, post.robot_com[0] < 0.1, flips
 
 
 def _jumper(pre, post, flips):
-    r = 10 * _dx(pre, post, 1) - 5 * jnp.abs(_dx(pre, post))
+    r = mul(10.0, _dx(pre, post, 1)) - mul(5.0, jnp.abs(_dx(pre, post)))
     return r, jnp.array(False), flips
 
 

@@ -7,6 +7,7 @@ from jax import custom_batching
 import numpy as np
 from flax import struct
 
+from misco_jax.sim.numerics import cross, dot2, exact_div, mul, tanh
 from misco_jax.sim.scene import Capacity, SimBody, Terrain
 
 DT = 1e-4
@@ -35,24 +36,8 @@ class SimState:
     fd_vel: jnp.ndarray  # (Pm, 2) used only by object contact (model §3.7)
 
 
-def _cross(a, b):
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def _dot2(a, b):
-    """a . b over a last axis of 2, as an elementwise expression: bit-identical to jnp.sum(a * b, -1),
-    but XLA can fuse it into its producer and consumers (a reduction starts a kernel of its own)."""
-    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
-
-
 def _perp(v):
     return jnp.stack([-v[..., 1], v[..., 0]], axis=-1)
-
-
-def exact_div(x, divisor: float):
-    """x / divisor as IEEE division: XLA rewrites division by a broadcast scalar into multiplication
-    by its reciprocal, which is not bit-identical to EvoGym's C++ division."""
-    return x / (divisor + 0.0 * x)
 
 
 def edge_accumulate(start: jnp.ndarray, values: jnp.ndarray, body: SimBody) -> jnp.ndarray:
@@ -75,7 +60,7 @@ def actuation_targets(action: jnp.ndarray, body: SimBody) -> jnp.ndarray:
     a = jnp.where(valid, action[jnp.maximum(ids, 0)], 0.0)
     count = valid.sum(axis=1)
     total = (0.0 + a[:, 0]) + a[:, 1]  # EvoGym sums the actions, then scales by L0 / count
-    return jnp.where(count > 0, total * (body.edge_rest / jnp.maximum(count, 1)), body.edge_rest)
+    return jnp.where(count > 0, mul(total, body.edge_rest / jnp.maximum(count, 1)), body.edge_rest)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -166,8 +151,8 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, fd_vel, *
     shared = jnp.any(m_pts[:, :, None] == r_pts[:, None, :], axis=-1)  # (K1, 4)
     rel = r_pos[:, None, :, :] - p_pos[:, :, None, :]  # (K1, 4 corners P, 4 corners of Rf, 2)
     tl, tr, br, bl = rel[..., 0, :], rel[..., 1, :], rel[..., 2, :], rel[..., 3, :]
-    alpha, beta, gamma = _cross(tl, tr), _cross(tr, br), _cross(br, tl)
-    delta, eps = _cross(tl, bl), _cross(bl, br)
+    alpha, beta, gamma = cross(tl, tr), cross(tr, br), cross(br, tl)
+    delta, eps = cross(tl, bl), cross(bl, br)
     halves = jnp.stack([(gamma * alpha >= 0) & (gamma * beta >= 0), (gamma * delta >= 0) & (gamma * eps >= 0)], -1)
     hit = jnp.any((pvalid[:, None] & ~shared)[..., None] & halves, axis=-1)  # (K1, 4) inside, as a reduction
 
@@ -200,16 +185,16 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, fd_vel, *
     d1 = b1 - a1  # (K2, 2, 2)
     d2 = rb - ra  # (K2, 4, 2)
     d1e, d2e = d1[:, :, None, :], d2[:, None, :, :]
-    det = -d1e[..., 0] * d2e[..., 1] + d2e[..., 0] * d1e[..., 1]  # (K2, 2, 4)
+    det = -mul(d1e[..., 0], d2e[..., 1]) + mul(d2e[..., 0], d1e[..., 1])  # (K2, 2, 4)
     q = ra[:, None, :, :] - a1[:, :, None, :]
     safe = jnp.where(jnp.abs(det) < PARALLEL_EPS, 1.0, det)
-    t = (-d2e[..., 1] * q[..., 0] + d2e[..., 0] * q[..., 1]) / safe
-    s = (-d1e[..., 1] * q[..., 0] + d1e[..., 0] * q[..., 1]) / safe
+    t = (-mul(d2e[..., 1], q[..., 0]) + mul(d2e[..., 0], q[..., 1])) / safe
+    s = (-mul(d1e[..., 1], q[..., 0]) + mul(d1e[..., 0], q[..., 1])) / safe
     crosses = (jnp.abs(det) >= PARALLEL_EPS) & (t >= 0) & (t <= 1) & (s >= 0) & (s <= 1)
     viable = surface & jnp.any(crosses, axis=1)  # (K2, 4)
-    seg_len = jnp.sqrt(_dot2(d2, d2))
+    seg_len = jnp.sqrt(dot2(d2, d2))
     dist = jnp.where(seg_len < 1e-6, 1000.0,
-                     jnp.abs(_cross(d2, P[:, None, :] - ra)) / jnp.where(seg_len < 1e-6, 1.0, seg_len))
+                     jnp.abs(cross(d2, P[:, None, :] - ra)) / jnp.where(seg_len < 1e-6, 1.0, seg_len))
     best = jnp.argmin(jnp.where(viable, dist, jnp.inf), axis=1)  # first minimum wins ties
     active = hvalid & jnp.any(viable, axis=1)
     depth = _pick(dist, best)
@@ -220,28 +205,28 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, fd_vel, *
 
     # penalty, damping and friction (model §4.4), in the C++ order of operations
     nvec = _perp(eb - ea)
-    nlen = jnp.sqrt(nvec[:, 0] * nvec[:, 0] + nvec[:, 1] * nvec[:, 1])[:, None]
-    n = nvec / jnp.where(nlen > 0, nlen, 1.0)
-    normal = (n * CONTACT_K) * (CONTACT_OFFSET + depth)[:, None]
-    n_mag = jnp.sqrt(normal[:, 0] * normal[:, 0] + normal[:, 1] * normal[:, 1])
+    nlen = jnp.sqrt(dot2(nvec, nvec))[:, None]
+    n = exact_div(nvec, jnp.where(nlen > 0, nlen, 1.0))  # Eigen's normalized() divides
+    normal = mul(n * CONTACT_K, (CONTACT_OFFSET + depth)[:, None])
+    n_mag = jnp.sqrt(dot2(normal, normal))
     def mobile_vel(ids):  # terrain points (ids >= pm) do not move
         return jnp.where((ids < pm)[:, None], fd_vel[jnp.minimum(ids, pm - 1)], 0.0)
 
     u_p, u_a, u_b = mobile_vel(pid), mobile_vel(a_id), mobile_vel(b_id)
 
     def along_n(u):
-        return (n[:, 0] * u[:, 0] + n[:, 1] * u[:, 1])[:, None]
+        return dot2(n, u)[:, None]
 
-    damp_p = ((n * -1.0) * along_n(u_p)) * CONTACT_DAMPING
-    damp_a = (n * along_n(u_a)) * CONTACT_DAMPING
-    damp_b = (n * along_n(u_b)) * CONTACT_DAMPING
+    damp_p = mul((n * -1.0) * along_n(u_p), CONTACT_DAMPING)
+    damp_a = mul(n * along_n(u_a), CONTACT_DAMPING)
+    damp_b = mul(n * along_n(u_b), CONTACT_DAMPING)
     tau = _perp(n)
-    xi = tau[:, 0] * u_p[:, 0] + tau[:, 1] * u_p[:, 1]
+    xi = dot2(tau, u_p)
     flip = xi < 0
     tau = jnp.where(flip[:, None], -tau, tau)
     xi = jnp.abs(xi)
     mu_n = jnp.where(active, FRICTION_MU * n_mag, 1.0)  # unused slots must not make 0/0
-    fric = ((((FRICTION_GAIN * tau) * -1.0) * FRICTION_MU) * n_mag[:, None]) * jnp.tanh(xi / mu_n)[:, None]
+    fric = mul((((FRICTION_GAIN * tau) * -1.0) * FRICTION_MU) * n_mag[:, None], tanh(xi / mu_n)[:, None])
     live = active[:, None]
     wa = w[:, None]
     f_p = jnp.where(live, wa * ((normal + damp_p) + fric), 0.0)
@@ -250,23 +235,78 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, fd_vel, *
     ids = jnp.concatenate([pid, a_id, b_id])
     forces = jnp.concatenate([f_p, f_a, f_b])
     contact = jnp.zeros((pm, 2), dtype).at[ids].add(forces, mode="drop")  # terrain ids are >= pm
-    return contact, (n_pairs > pairs) | (n_hits > contacts)
+    return contact, (n_pairs > pairs) | (n_hits > contacts), n_pairs, n_hits
 
 
-def _two_tier_narrow_phase(static: dict, fast: tuple, full: tuple):
-    """The narrow phase over a leading batch axis: every env at the `fast` buffer sizes, then, only if
-    some env overflowed them, every env again at the `full` sizes (the same bits where the fast ones
-    sufficed). The batch-wide test makes the second pass a real branch: a vmapped `lax.cond` or
-    `while_loop` would run or carry it every substep. A new vmap axis is folded into the batch axis,
-    so nested vmaps (population x envs) share one test."""
+def window_candidates(lo, hi, surf, occ, t_lo, t_hi, win: int):
+    """Moving cells against terrain cells: a win x win window of world voxels anchored at each moving
+    cell's floor(lo / 0.1) - 1 (model §4.9). Returns the (Cd * win * win,) box-overlap mask, the window's
+    terrain cell ids (Cd, win * win) (-1 where none) and whether some surface cell spans more voxels than
+    the window holds. Candidates are ordered (cell, y, x), so a wider window keeps the relative order of
+    the candidates a narrower one found, and hence the forces' bits."""
+    cd = lo.shape[0]
+    cell_lo = jnp.floor(exact_div(lo, 0.1)).astype(jnp.int32)
+    anchor = cell_lo - 1  # (Cd, 2)
+    offs = jnp.arange(win, dtype=jnp.int32)
+    gx = anchor[:, 0, None, None] + offs[None, None, :]  # (Cd, 1, win)
+    gy = anchor[:, 1, None, None] + offs[None, :, None]  # (Cd, win, 1)
+    gh, gw = occ.shape
+    inside = (gx >= 0) & (gx < gw) & (gy >= 0) & (gy < gh)
+    sid = jnp.where(inside, occ[jnp.clip(gy, 0, gh - 1), jnp.clip(gx, 0, gw - 1)], -1).reshape(cd, -1)
+    sidc = jnp.maximum(sid, 0)
+    t_box = (lo[:, None] <= t_hi[sidc]) & (hi[:, None] >= t_lo[sidc])
+    # ends in a reduction over every condition, so XLA computes the mask once instead of re-fusing it
+    # into each consumer (optimisation barriers are dropped on CPU)
+    ds_overlap = jnp.all(jnp.concatenate([t_box, ((sid >= 0) & surf[:, None])[..., None]], axis=-1), axis=-1)
+    span = jnp.floor(exact_div(hi, 0.1)).astype(jnp.int32) - cell_lo
+    return ds_overlap.reshape(-1), sid, jnp.any(surf[:, None] & (span > win - 2))
+
+
+def exhaustive_window(capacity: Capacity) -> int:
+    """Window side of the last contact tier: room for a cell box spanning `window + 2` voxels."""
+    return capacity.window + 2
+
+
+def _tiered_narrow_phase(static: dict, fast: tuple, full: tuple, last_win: int):
+    """The narrow phase over a leading batch axis, in up to three tiers, each run only when some env of
+    the batch needs it: every env at the `fast` buffer sizes; if some env overflowed them (or a cell
+    outgrew the terrain window), every env at the `full` sizes; if still some env did, every env with
+    buffers that hold every candidate pair and every corner of them, over a wider terrain window. A
+    buffer can therefore never overflow. Where a smaller tier sufficed, a larger one gives the same bits:
+    the kept entries and their order do not depend on the sizes, and empty slots add exact zeros.
+
+    The batch-wide test makes each further pass a real branch: a vmapped `lax.cond` or `while_loop`
+    would run or carry it every substep. A new vmap axis is folded into the batch axis, so nested vmaps
+    (population x envs) share one test."""
+    win = static["win"]
 
     @custom_batching.custom_vmap
-    def run(*arrays):
-        def narrow(pairs, contacts):
-            return jax.vmap(lambda *a: _narrow_phase(*a, **static, pairs=pairs, contacts=contacts))(*arrays)
+    def run(dd_mask, ds_mask, sid, window_spill, lo, hi, surf, occ, t_lo, t_hi, cell_corners, all_cells,
+            all_sides, fd_vel):
+        def narrow(candidates, ids, window, pairs, contacts):
+            kw = dict(static, win=window, pairs=pairs, contacts=contacts)
+            return jax.vmap(lambda *a: _narrow_phase(*a, **kw)[:2])(candidates, ids, cell_corners, all_cells,
+                                                                    all_sides, fd_vel)
 
-        contact, spilled = narrow(*fast)
-        return jax.lax.cond(jnp.any(spilled), lambda: narrow(*full), lambda: (contact, spilled))
+        candidates = jnp.concatenate([dd_mask, ds_mask], axis=1)
+
+        def exhaustive():
+            ds3, sid3, spill3 = jax.vmap(lambda *a: window_candidates(*a, last_win))(lo, hi, surf, occ, t_lo, t_hi)
+            every = jnp.concatenate([dd_mask, ds3], axis=1)
+            n = every.shape[1]  # all unordered candidates, each used in both directions, 4 corners each
+            contact, _ = narrow(every, sid3, last_win, 2 * n, 8 * n)
+            return contact, spill3
+
+        def second():
+            contact, spilled = narrow(candidates, sid, win, *full)
+            spilled = spilled | window_spill
+            return jax.lax.cond(jnp.any(spilled), exhaustive, lambda: (contact, spilled))
+
+        if fast == full:
+            return second()
+        contact, spilled = narrow(candidates, sid, win, *fast)
+        spilled = spilled | window_spill
+        return jax.lax.cond(jnp.any(spilled), second, lambda: (contact, spilled))
 
     @run.def_vmap
     def _fold(axis_size, in_batched, *arrays):
@@ -281,7 +321,8 @@ def _two_tier_narrow_phase(static: dict, fast: tuple, full: tuple):
 def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
                    capacity: Capacity):
     """Object-contact forces on the moving points, the moving cells' box-overlap matrix (for the
-    instability check) and a flag raised when a contact buffer overflowed."""
+    instability check) and a flag raised only when a cell box spans more voxels than even the last
+    tier's window holds (an edge stretched past about 4x its rest length after the clamps)."""
     dtype = pos.dtype
     pm = pos.shape[0]
     cd = body.cell_points.shape[0]
@@ -294,46 +335,55 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     cell_corners = jnp.concatenate([corners, t_points[terrain.cell_points]])
     lo, hi = corners.min(axis=1), corners.max(axis=1)
     surf = body.cell_surface
-    # Each mask below ends in a reduction over every condition: XLA-CPU cannot fuse a reduction into
-    # its consumers, so the mask is computed once rather than re-fused (and recomputed) into each
-    # consumer (optimisation barriers are dropped on CPU). It was measured with the earlier prefix-scan
-    # compaction, whose ~10 levels each re-fused the mask; not re-measured with the popcount one.
+    # ends in a reduction, like the window mask (window_candidates)
     box = (lo[:, None, :] <= hi[None, :, :]) & (hi[:, None, :] >= lo[None, :, :])
     overlap = jnp.all(jnp.concatenate([box, (surf[:, None] & surf[None, :])[..., None]], axis=-1), axis=-1)
     iu, ju = np.triu_indices(cd, k=1)
     dd_mask = overlap.reshape(-1)[jnp.asarray(iu * cd + ju, dtype=jnp.int32)]  # unordered pairs i < j
 
-    # moving cell against terrain: a window of world voxels around each moving cell (model §4.9)
-    win = capacity.window
-    cell_lo = jnp.floor(exact_div(lo, 0.1)).astype(jnp.int32)
-    anchor = cell_lo - 1  # (Cd, 2)
-    offs = jnp.arange(win, dtype=jnp.int32)
-    gx = anchor[:, 0, None, None] + offs[None, None, :]  # (Cd, 1, win)
-    gy = anchor[:, 1, None, None] + offs[None, :, None]  # (Cd, win, 1)
     occ = terrain.occupancy[layout]
-    gh, gw = occ.shape
-    inside = (gx >= 0) & (gx < gw) & (gy >= 0) & (gy < gh)
-    sid = jnp.where(inside, occ[jnp.clip(gy, 0, gh - 1), jnp.clip(gx, 0, gw - 1)], -1).reshape(cd, -1)
-    sidc = jnp.maximum(sid, 0)
-    t_lo, t_hi = terrain.cell_lo[layout].astype(dtype)[sidc], terrain.cell_hi[layout].astype(dtype)[sidc]
-    t_box = (lo[:, None] <= t_hi) & (hi[:, None] >= t_lo)
-    ds_overlap = jnp.all(jnp.concatenate([t_box, ((sid >= 0) & surf[:, None])[..., None]], axis=-1), axis=-1)
-    span = jnp.floor(exact_div(hi, 0.1)).astype(jnp.int32) - cell_lo
-    window_overflow = jnp.any(surf[:, None] & (span > win - 2))
-    ds_mask = ds_overlap.reshape(-1)
+    t_lo, t_hi = terrain.cell_lo[layout].astype(dtype), terrain.cell_hi[layout].astype(dtype)
+    ds_mask, sid, window_spill = window_candidates(lo, hi, surf, occ, t_lo, t_hi, capacity.window)
 
-    # Two tiers: buffers sized for the usual substep first, and full capacity only for a substep in
-    # which some env of the batch overflowed them, so that the common case pays for small buffers only.
-    static = dict(n_dd=dd_mask.shape[0], win=win, cr=capacity.cells)
-    arrays = (jnp.concatenate([dd_mask, ds_mask]), sid, cell_corners, all_cells, all_sides, fd_vel)
+    static = dict(n_dd=dd_mask.shape[0], win=capacity.window, cr=capacity.cells)
     full = (capacity.pairs, capacity.contacts)
     fast = (min(capacity.fast_pairs, capacity.pairs), min(capacity.fast_contacts, capacity.contacts))
-    if fast == full:
-        contact, spilled = _narrow_phase(*arrays, **static, pairs=full[0], contacts=full[1])
-    else:
-        contact, spilled = _two_tier_narrow_phase(static, fast, full)(*[a[None] for a in arrays])
-        contact, spilled = contact[0], spilled[0]
-    return contact, overlap, spilled | window_overflow
+    arrays = (dd_mask, ds_mask, sid, window_spill, lo, hi, surf, occ, t_lo, t_hi, cell_corners, all_cells,
+              all_sides, fd_vel)
+    run = _tiered_narrow_phase(static, fast, full, exhaustive_window(capacity))
+    contact, spilled = run(*[a[None] for a in arrays])
+    return contact[0], overlap, spilled[0]
+
+
+def contact_demand(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
+                   capacity: Capacity):
+    """What one substep's contact needs (diagnostics, benchmarks/contact_hunt.py): the directed cell
+    pairs and corner hits the narrow phase finds with unbounded buffers over the last tier's window, and
+    the widest surface-cell box in voxels (floor(hi / 0.1) - floor(lo / 0.1)), against which the windows
+    of `capacity.window` and `exhaustive_window(capacity)` hold spans up to `window - 2`."""
+    dtype = pos.dtype
+    pm, cd = pos.shape[0], body.cell_points.shape[0]
+    corners = pos[body.cell_points]
+    lo, hi = corners.min(axis=1), corners.max(axis=1)
+    surf = body.cell_surface
+    box = (lo[:, None, :] <= hi[None, :, :]) & (hi[:, None, :] >= lo[None, :, :])
+    overlap = jnp.all(box, axis=-1) & surf[:, None] & surf[None, :]
+    iu, ju = np.triu_indices(cd, k=1)
+    dd_mask = overlap[iu, ju]
+    t_points = terrain.points[layout].astype(dtype)
+    occ = terrain.occupancy[layout]
+    t_lo, t_hi = terrain.cell_lo[layout].astype(dtype), terrain.cell_hi[layout].astype(dtype)
+    win = exhaustive_window(capacity)
+    ds_mask, sid, _ = window_candidates(lo, hi, surf, occ, t_lo, t_hi, win)
+    candidates = jnp.concatenate([dd_mask, ds_mask])
+    n = candidates.shape[0]
+    _, _, n_pairs, n_hits = _narrow_phase(
+        candidates, sid, jnp.concatenate([corners, t_points[terrain.cell_points]]),
+        jnp.concatenate([body.cell_points, terrain.cell_points + pm]),
+        jnp.concatenate([body.cell_side_surface, terrain.cell_side_surface]), fd_vel,
+        n_dd=dd_mask.shape[0], win=win, cr=capacity.cells, pairs=2 * n, contacts=8 * n)
+    span = jnp.floor(exact_div(hi, 0.1)).astype(jnp.int32) - jnp.floor(exact_div(lo, 0.1)).astype(jnp.int32)
+    return n_pairs, n_hits, jnp.max(jnp.where(surf[:, None], span, 0))
 
 
 def instability(overlap: jnp.ndarray, body: SimBody) -> jnp.ndarray:
@@ -350,27 +400,27 @@ def instability(overlap: jnp.ndarray, body: SimBody) -> jnp.ndarray:
 def _spring_and_body_forces(x, w, rest, contact, body: SimBody):
     a, b = body.edge_points[:, 0], body.edge_points[:, 1]
     d = x[a] - x[b]
-    length = jnp.sqrt(_dot2(d, d))
+    length = jnp.sqrt(dot2(d, d))
     safe = jnp.where(body.edge_mask, length, 1.0)
     s = jnp.where(body.edge_mask, (length - rest) * body.edge_stiffness / safe, 0.0)
     force = edge_accumulate(jnp.zeros_like(x), s[:, None] * d, body)
-    force = force + w * -DRAG
+    force = force + mul(w, -DRAG)
     force = force.at[:, 1].add(-GRAVITY)
     force = force + contact
     y = x[:, 1]
-    normal = jnp.where(y < 0, -GROUND_K * y, 0.0)
-    fx = -GROUND_FRICTION * (normal * jnp.tanh((w[:, 0] * normal) * 0.2))
+    normal = jnp.where(y < 0, mul(-GROUND_K, y), 0.0)
+    fx = mul(-GROUND_FRICTION, mul(normal, tanh(mul(w[:, 0] * normal, 0.2))))
     return force + jnp.stack([fx, normal], axis=-1)
 
 
 def _global_clamp(pos, body: SimBody):
     a, b = body.edge_points[:, 0], body.edge_points[:, 1]
     d = pos[a] - pos[b]
-    length = jnp.sqrt(_dot2(d, d))
+    length = jnp.sqrt(dot2(d, d))
     safe = jnp.where(body.edge_mask, length, 1.0)
     strain = length / body.edge_rest
-    excess = jnp.where(strain > GLOBAL_MAX, length - GLOBAL_MAX * body.edge_rest,
-                       jnp.where(strain < GLOBAL_MIN, length - GLOBAL_MIN * body.edge_rest, 0.0))
+    excess = jnp.where(strain > GLOBAL_MAX, length - mul(GLOBAL_MAX, body.edge_rest),
+                       jnp.where(strain < GLOBAL_MIN, length - mul(GLOBAL_MIN, body.edge_rest), 0.0))
     corr = (d * jnp.where(body.edge_mask, excess / (safe * 2), 0.0)[:, None]) * GLOBAL_GAIN
     return edge_accumulate(pos, corr, body)
 
@@ -388,7 +438,7 @@ def _rigid_clamp(pos, body: SimBody):
         px, py = xy
         mate, has = body.wave_partner[k], body.wave_has[k]
         dx, dy = px - px[mate], py - py[mate]
-        length = jnp.sqrt(dx * dx + dy * dy)
+        length = jnp.sqrt(mul(dx, dx) + mul(dy, dy))
         safe = jnp.where(has, length, 1.0)
         strain = exact_div(length, 0.1)
         over, under = strain >= RIGID_MAX, strain <= RIGID_MIN
@@ -410,16 +460,16 @@ def substep(state: SimState, targets, body: SimBody, terrain: Terrain, layout, c
     unstable = instability(overlap, body)
     a, b = body.edge_points[:, 0], body.edge_points[:, 1]
     d = pos[a] - pos[b]
-    length = jnp.sqrt(_dot2(d, d))
-    rest = length + RELAX * (targets - length)
+    length = jnp.sqrt(dot2(d, d))
+    rest = length + mul(RELAX, targets - length)
 
     def f(x, w):
         return _spring_and_body_forces(x, w, rest, contact, body)
 
-    k1x, k1v = vel * DT, f(pos, vel) * DT
-    k2x, k2v = (vel + k1v * 0.5) * DT, f(pos + k1x * 0.5, vel + k1v * 0.5) * DT
-    k3x, k3v = (vel + k2v * 0.5) * DT, f(pos + k2x * 0.5, vel + k2v * 0.5) * DT
-    k4x, k4v = (vel + k3v) * DT, f(pos + k3x, vel + k3v) * DT
+    k1x, k1v = mul(vel, DT), mul(f(pos, vel), DT)
+    k2x, k2v = mul(vel + k1v * 0.5, DT), mul(f(pos + k1x * 0.5, vel + k1v * 0.5), DT)
+    k3x, k3v = mul(vel + k2v * 0.5, DT), mul(f(pos + k2x * 0.5, vel + k2v * 0.5), DT)
+    k4x, k4v = mul(vel + k3v, DT), mul(f(pos + k3x, vel + k3v), DT)
     live = body.point_mask[:, None]
     new_pos = pos + jnp.where(live, exact_div(k1x + 2 * k2x + 2 * k3x + k4x, 6.0), 0.0)
     new_vel = vel + jnp.where(live, exact_div(k1v + 2 * k2v + 2 * k3v + k4v, 6.0), 0.0)

@@ -19,13 +19,15 @@ POINT_DEGREE = 8  # a point is shared by at most 4 cells: 4 sides + 4 diagonals
 class Capacity:
     """Static sizes of one compiled program: the largest body box and the contact buffers.
 
-    `pairs` bounds the box-overlapping cell pairs per substep and `contacts` the corners found inside
-    another cell; past either, the overflow flag of the state is raised (results are then no longer
-    exact). `fast_pairs` and `fast_contacts` are the smaller buffers every substep tries first: when
-    one of them is too small for some env of the batch, that substep's narrow phase runs again with
-    `pairs` and `contacts`. The results are the same bits either way; only the time differs (set them
-    equal to `pairs` and `contacts` for a single tier). `window` is the side, in voxels, of the terrain
-    lookup window around each moving cell."""
+    Contact runs in up to three tiers per substep, each only when some env of the batch needs it:
+    buffers of `fast_pairs` directed cell pairs and `fast_contacts` corner hits; then `pairs` and
+    `contacts`; then buffers that hold every candidate (all cell pairs whose boxes overlap, both
+    directions, all four corners each) over a terrain window two voxels wider. No buffer can
+    overflow; the sizes only set the speed, never the results (the same bits in every tier).
+    `window` is the side, in voxels, of the terrain lookup window around each moving cell; the last
+    tier's window holds any cell box spanning up to `window` voxels, that is an edge stretched to about
+    four times its rest length after the clamps (never seen: benchmarks/contact_hunt.py records the
+    widest span, 2). Only past that does `info["contact_overflow"]` rise."""
 
     height: int = 5
     width: int = 5
