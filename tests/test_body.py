@@ -108,3 +108,17 @@ def test_larger_capacity_is_a_parameter():
     params = env.make_params(np.full((7, 7), 3))
     assert int(params.body.n_robot_points) == 64
     assert env.obs_size == 2 + 2 * max_points(7, 7)
+
+
+def test_surface_sides_run_clockwise_as_evogym_stores_them():
+    """EvoGym's swap_edge orients every surface side clockwise; the spring sums' order follows it."""
+    from misco_jax.sim.body import BL, BOTTOM, BR, LEFT, RIGHT, TL, TOP, TR, compile_object
+    topo = compile_object(np.array([[3, 3]]))
+    left, right = topo.cell_points
+    ends = lambda cell, side: tuple(topo.edge_points[topo.cell_sides[cell, side]])  # noqa: E731
+    assert ends(0, TOP) == (left[TL], left[TR])
+    assert ends(0, BOTTOM) == (left[BR], left[BL])  # surface: swapped from the creation direction
+    assert ends(0, LEFT) == (left[BL], left[TL])  # surface: swapped
+    assert ends(0, RIGHT) == (left[TR], left[BR])  # shared with the right cell's left side: interior
+    assert ends(1, BOTTOM) == (right[BR], right[BL])
+    assert ends(1, LEFT) == ends(0, RIGHT)  # the shared side keeps its creation direction

@@ -34,7 +34,7 @@ class ObjectTopology:
     cell_points: np.ndarray  # (C, 4) int point ids TL, TR, BR, BL
     cell_sides: np.ndarray  # (C, 4) int edge ids top, right, bottom, left
     cell_side_surface: np.ndarray  # (C, 4) bool: side has no connected neighbour
-    edge_points: np.ndarray  # (E, 2) int endpoints (a, b) as created
+    edge_points: np.ndarray  # (E, 2) int endpoints (a, b) as EvoGym stores them (surface sides clockwise)
     edge_rest: np.ndarray  # (E,) float L0
     edge_stiffness: np.ndarray  # (E,) float
     actuator_cells: np.ndarray  # (n_act,) int cell ids of actuators, action order
@@ -195,6 +195,17 @@ def compile_object(grid: np.ndarray, connections: Iterable[tuple[int, int]] | No
         if materials[i] == RIGID:
             for s in (TOP, RIGHT, BOTTOM, LEFT):
                 rigid_items.append(edges[cell_sides[i, s]])
+
+    # EvoGym's ObjectCreator then orients every surface side clockwise (Environment::swap_edge swaps
+    # a and b): an unconnected bottom side runs BR -> BL, an unconnected left side BL -> TL. The spring
+    # and global-clamp sums add every edge's a end, then its b end, so this decides the order in which
+    # each point's sum is added (the last bits; free fall is then bit-identical to EvoGym). The rigid
+    # clamp's items above keep the creation direction, as EvoGym's do.
+    for i in range(len(cells)):
+        for side in (BOTTOM, LEFT):
+            if side_surface[i, side]:
+                e = cell_sides[i, side]
+                edges[e] = (edges[e][1], edges[e][0])
 
     return ObjectTopology(
         grid=grid,

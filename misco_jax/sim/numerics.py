@@ -32,6 +32,15 @@ def mul(a, b):
     return p + 0.0 * p
 
 
+def opaque(c, like):
+    """The constant c at like's shape, as a value XLA's simplifier cannot fold into other constants.
+
+    XLA reassociates products with constants, which EvoGym's C++ (each operation rounded left to right)
+    does not: ((1200 * t) * -1) * 0.2 became t * -240, and (n * K) * y became n * (K * y), in the
+    optimised HLO. 0 * like is not simplified away (it is NaN for an infinite like)."""
+    return c + 0.0 * like
+
+
 def exact_div(x, divisor):
     """x / divisor as IEEE division, for a constant or an array that broadcasts to x's shape.
 
@@ -115,9 +124,9 @@ def _expm1(x):
 def tanh(x):
     """tanh by glibc's algorithm for float64 (the same bits on every ISA); XLA's tanh for float32.
 
-    Against this machine's libm it agreed on all but about 0.2 % of random arguments, by 1 ulp: glibc
-    selects an FMA build of expm1 on CPUs with FMA (`expm1` is an IFUNC), whose contractions are not
-    reproduced here. XLA's float64 tanh differed from it on about half of all arguments, by up to 6 ulp."""
+    Against this machine's libm (glibc 2.36) it agreed on all but about 0.07 % of random arguments,
+    which differ by at most 3 ulp, around |x| in 0.1..0.25: glibc selects an FMA build of expm1 on CPUs
+    with FMA (`expm1` is an IFUNC there), whose contractions are not reproduced here. XLA's float64 tanh differed from it on about half of all arguments, by up to 6 ulp."""
     if x.dtype != jnp.float64:
         return jnp.tanh(x)
     hx = _high_word(x)

@@ -7,7 +7,7 @@ from jax import custom_batching
 import numpy as np
 from flax import struct
 
-from misco_jax.sim.numerics import cross, dot2, exact_div, mul, tanh
+from misco_jax.sim.numerics import cross, dot2, exact_div, mul, opaque, tanh
 from misco_jax.sim.scene import Capacity, SimBody, Terrain
 
 DT = 1e-4
@@ -207,7 +207,7 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, fd_vel, *
     nvec = _perp(eb - ea)
     nlen = jnp.sqrt(dot2(nvec, nvec))[:, None]
     n = exact_div(nvec, jnp.where(nlen > 0, nlen, 1.0))  # Eigen's normalized() divides
-    normal = mul(n * CONTACT_K, (CONTACT_OFFSET + depth)[:, None])
+    normal = mul(n * opaque(CONTACT_K, n), (CONTACT_OFFSET + depth)[:, None])
     n_mag = jnp.sqrt(dot2(normal, normal))
     def mobile_vel(ids):  # terrain points (ids >= pm) do not move
         return jnp.where((ids < pm)[:, None], fd_vel[jnp.minimum(ids, pm - 1)], 0.0)
@@ -226,7 +226,8 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, fd_vel, *
     tau = jnp.where(flip[:, None], -tau, tau)
     xi = jnp.abs(xi)
     mu_n = jnp.where(active, FRICTION_MU * n_mag, 1.0)  # unused slots must not make 0/0
-    fric = mul((((FRICTION_GAIN * tau) * -1.0) * FRICTION_MU) * n_mag[:, None], tanh(xi / mu_n)[:, None])
+    fric = ((opaque(FRICTION_GAIN, tau) * tau) * -1.0) * opaque(FRICTION_MU, tau)
+    fric = mul(fric * n_mag[:, None], tanh(xi / mu_n)[:, None])
     live = active[:, None]
     wa = w[:, None]
     f_p = jnp.where(live, wa * ((normal + damp_p) + fric), 0.0)

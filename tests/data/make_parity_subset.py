@@ -11,7 +11,7 @@ import numpy as np
 
 STEPS = 100
 CASES = ["Walker-v0__s0__sine", "Walker-v0__mixed__hold", "Climber-v0__s0__hold", "DownStepper-v0__s0__sine",
-         "Carrier-v0__walker__hold", "Pusher-v0__s1__hold", "Catcher-v0__s0__sine", "PlatformJumper-v0__s0__sine",
+         "Carrier-v0__walker__hold", "Pusher-v0__s1__hold", "Catcher-v0__s0__sine", "DownStepper-v0__walker__sine", "PlatformJumper-v0__s0__sine",
          "Flipper-v0__s1__sine", "Jumper-v0__walker__sine", "drop__single_vact__h2", "drop__walker__h6"]
 
 
