@@ -124,7 +124,7 @@ def main(argv=None) -> dict:
     if args.bodies < 1:
         ap.error("--bodies must be at least 1")
     others = [t for t in args.tasks if t != "Jumper-v0"]
-    jumper = args.bodies // 3 if "Jumper-v0" in args.tasks else 0
+    jumper = 0 if "Jumper-v0" not in args.tasks else (args.bodies // 3 if others else args.bodies)
     counts = {"Jumper-v0": jumper} if jumper else {}
     rest = args.bodies - jumper
     for i, t in enumerate(others):

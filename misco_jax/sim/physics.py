@@ -268,13 +268,17 @@ def exhaustive_window(capacity: Capacity) -> int:
     return capacity.window + 2
 
 
+LAST_TIER_ENVS = 8  # envs per pass of the last contact tier (its buffers are ~5 MB per env)
+
+
 def _tiered_narrow_phase(static: dict, fast: tuple, full: tuple, last_win: int):
     """The narrow phase over a leading batch axis, in up to three tiers, each run only when some env of
     the batch needs it: every env at the `fast` buffer sizes; if some env overflowed them (or a cell
-    outgrew the terrain window), every env at the `full` sizes; if still some env did, every env with
-    buffers that hold every candidate pair and every corner of them, over a wider terrain window. A
-    buffer can therefore never overflow. Where a smaller tier sufficed, a larger one gives the same bits:
-    the kept entries and their order do not depend on the sizes, and empty slots add exact zeros.
+    outgrew the terrain window), every env at the `full` sizes; then the envs that still overflowed,
+    `LAST_TIER_ENVS` at a time, with buffers that hold every candidate pair and every corner of them,
+    over a wider terrain window. A buffer can therefore never overflow, and the last tier's memory does
+    not grow with the batch. Where a smaller tier sufficed, a larger one gives the same bits: the kept
+    entries and their order do not depend on the sizes, and empty slots add exact zeros.
 
     The batch-wide test makes each further pass a real branch: a vmapped `lax.cond` or `while_loop`
     would run or carry it every substep. A new vmap axis is folded into the batch axis, so nested vmaps
@@ -284,28 +288,42 @@ def _tiered_narrow_phase(static: dict, fast: tuple, full: tuple, last_win: int):
     @custom_batching.custom_vmap
     def run(dd_mask, ds_mask, sid, window_spill, lo, hi, surf, occ, t_lo, t_hi, cell_corners, all_cells,
             all_sides, fd_vel):
-        def narrow(candidates, ids, window, pairs, contacts):
+        def narrow(candidates, ids, window, pairs, contacts, corners, cells, sides, vel):
             kw = dict(static, win=window, pairs=pairs, contacts=contacts)
-            return jax.vmap(lambda *a: _narrow_phase(*a, **kw)[:2])(candidates, ids, cell_corners, all_cells,
-                                                                    all_sides, fd_vel)
+            return jax.vmap(lambda *a: _narrow_phase(*a, **kw)[:2])(candidates, ids, corners, cells, sides, vel)
 
         candidates = jnp.concatenate([dd_mask, ds_mask], axis=1)
+        per_env = (cell_corners, all_cells, all_sides, fd_vel)
 
-        def exhaustive():
-            ds3, sid3, spill3 = jax.vmap(lambda *a: window_candidates(*a, last_win))(lo, hi, surf, occ, t_lo, t_hi)
-            every = jnp.concatenate([dd_mask, ds3], axis=1)
-            n = every.shape[1]  # all unordered candidates, each used in both directions, 4 corners each
-            contact, _ = narrow(every, sid3, last_win, 2 * n, 8 * n)
-            return contact, spill3
+        def last_tier(contact, spilled):
+            b = contact.shape[0]
+            slots = min(b, LAST_TIER_ENVS)
+            env_arrays = (dd_mask, lo, hi, surf, occ, t_lo, t_hi) + per_env
+
+            def one_pass(carry):
+                contact, todo, spill = carry
+                idx, count = compact(todo, slots)
+                sub = [a[idx] for a in env_arrays]
+                ds3, sid3, spill3 = jax.vmap(lambda *a: window_candidates(*a, last_win))(*sub[1:7])
+                every = jnp.concatenate([sub[0], ds3], axis=1)
+                n = every.shape[1]  # all unordered candidates, each used in both directions, 4 corners each
+                c3, _ = narrow(every, sid3, last_win, 2 * n, 8 * n, *sub[7:])
+                target = jnp.where(jnp.arange(slots) < count, idx, b)  # empty slots write nothing
+                return (contact.at[target].set(c3, mode="drop"), todo.at[target].set(False, mode="drop"),
+                        spill.at[target].set(spill3, mode="drop"))
+
+            contact, _, spill = jax.lax.while_loop(lambda c: jnp.any(c[1]), one_pass,
+                                                   (contact, spilled, jnp.zeros_like(spilled)))
+            return contact, spill
 
         def second():
-            contact, spilled = narrow(candidates, sid, win, *full)
+            contact, spilled = narrow(candidates, sid, win, *full, *per_env)
             spilled = spilled | window_spill
-            return jax.lax.cond(jnp.any(spilled), exhaustive, lambda: (contact, spilled))
+            return jax.lax.cond(jnp.any(spilled), last_tier, lambda c, s: (c, s), contact, spilled)
 
         if fast == full:
             return second()
-        contact, spilled = narrow(candidates, sid, win, *fast)
+        contact, spilled = narrow(candidates, sid, win, *fast, *per_env)
         spilled = spilled | window_spill
         return jax.lax.cond(jnp.any(spilled), second, lambda: (contact, spilled))
 
