@@ -337,41 +337,46 @@ def _tiered_narrow_phase(static: dict, fast: tuple, full: tuple, last_win: int):
     return run
 
 
-def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
-                   capacity: Capacity):
-    """Object-contact forces on the moving points, the moving cells' box-overlap matrix (for the
-    instability check) and a flag raised only when a cell box spans more voxels than even the last
-    tier's window holds (an edge stretched past about 4x its rest length after the clamps)."""
+def _contact_inputs(pos: jnp.ndarray, body: SimBody, terrain: Terrain, layout) -> dict:
+    """What every contact tier (and `contact_demand`) reads: each cell's corners and box, the moving
+    cells' box-overlap matrix and its unordered pairs, and the layout's terrain tables."""
     dtype = pos.dtype
-    pm = pos.shape[0]
-    cd = body.cell_points.shape[0]
+    pm, cd = pos.shape[0], body.cell_points.shape[0]
     t_points = terrain.points[layout].astype(dtype)
-    all_cells = jnp.concatenate([body.cell_points, terrain.cell_points + pm])
-    all_sides = jnp.concatenate([body.cell_side_surface, terrain.cell_side_surface])
-
     corners = pos[body.cell_points]  # (Cd, 4, 2)
-    # every cell's corner positions, gathered once: pairs then copy a cell's 4 corners in one slice
-    cell_corners = jnp.concatenate([corners, t_points[terrain.cell_points]])
     lo, hi = corners.min(axis=1), corners.max(axis=1)
     surf = body.cell_surface
     # ends in a reduction, like the window mask (window_candidates)
     box = (lo[:, None, :] <= hi[None, :, :]) & (hi[:, None, :] >= lo[None, :, :])
     overlap = jnp.all(jnp.concatenate([box, (surf[:, None] & surf[None, :])[..., None]], axis=-1), axis=-1)
     iu, ju = np.triu_indices(cd, k=1)
-    dd_mask = overlap.reshape(-1)[jnp.asarray(iu * cd + ju, dtype=jnp.int32)]  # unordered pairs i < j
+    return dict(
+        lo=lo, hi=hi, surf=surf, overlap=overlap,
+        dd_mask=overlap.reshape(-1)[jnp.asarray(iu * cd + ju, dtype=jnp.int32)],  # unordered pairs i < j
+        # every cell's corner positions, gathered once: pairs then copy a cell's 4 corners in one slice
+        cell_corners=jnp.concatenate([corners, t_points[terrain.cell_points]]),
+        all_cells=jnp.concatenate([body.cell_points, terrain.cell_points + pm]),
+        all_sides=jnp.concatenate([body.cell_side_surface, terrain.cell_side_surface]),
+        occ=terrain.occupancy[layout], t_lo=terrain.cell_lo[layout].astype(dtype),
+        t_hi=terrain.cell_hi[layout].astype(dtype))
 
-    occ = terrain.occupancy[layout]
-    t_lo, t_hi = terrain.cell_lo[layout].astype(dtype), terrain.cell_hi[layout].astype(dtype)
-    ds_mask, sid, window_spill = window_candidates(lo, hi, surf, occ, t_lo, t_hi, capacity.window)
 
-    static = dict(n_dd=dd_mask.shape[0], win=capacity.window, cr=capacity.cells)
+def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
+                   capacity: Capacity):
+    """Object-contact forces on the moving points, the moving cells' box-overlap matrix (for the
+    instability check) and a flag raised only when a cell box spans more voxels than even the last
+    tier's window holds (an edge stretched past about 4x its rest length after the clamps)."""
+    c = _contact_inputs(pos, body, terrain, layout)
+    ds_mask, sid, window_spill = window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"],
+                                                   capacity.window)
+    static = dict(n_dd=c["dd_mask"].shape[0], win=capacity.window, cr=capacity.cells)
     full = (capacity.pairs, capacity.contacts)
     fast = (min(capacity.fast_pairs, capacity.pairs), min(capacity.fast_contacts, capacity.contacts))
-    arrays = (dd_mask, ds_mask, sid, window_spill, lo, hi, surf, occ, t_lo, t_hi, cell_corners, all_cells,
-              all_sides, fd_vel)
+    arrays = (c["dd_mask"], ds_mask, sid, window_spill, c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"],
+              c["t_hi"], c["cell_corners"], c["all_cells"], c["all_sides"], fd_vel)
     run = _tiered_narrow_phase(static, fast, full, exhaustive_window(capacity))
     contact, spilled = run(*[a[None] for a in arrays])
-    return contact[0], overlap, spilled[0]
+    return contact[0], c["overlap"], spilled[0]
 
 
 def contact_demand(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
@@ -380,29 +385,17 @@ def contact_demand(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     pairs and corner hits the narrow phase finds with unbounded buffers over the last tier's window, and
     the widest surface-cell box in voxels (floor(hi / 0.1) - floor(lo / 0.1)), against which the windows
     of `capacity.window` and `exhaustive_window(capacity)` hold spans up to `window - 2`."""
-    dtype = pos.dtype
-    pm, cd = pos.shape[0], body.cell_points.shape[0]
-    corners = pos[body.cell_points]
-    lo, hi = corners.min(axis=1), corners.max(axis=1)
-    surf = body.cell_surface
-    box = (lo[:, None, :] <= hi[None, :, :]) & (hi[:, None, :] >= lo[None, :, :])
-    overlap = jnp.all(box, axis=-1) & surf[:, None] & surf[None, :]
-    iu, ju = np.triu_indices(cd, k=1)
-    dd_mask = overlap[iu, ju]
-    t_points = terrain.points[layout].astype(dtype)
-    occ = terrain.occupancy[layout]
-    t_lo, t_hi = terrain.cell_lo[layout].astype(dtype), terrain.cell_hi[layout].astype(dtype)
+    c = _contact_inputs(pos, body, terrain, layout)
     win = exhaustive_window(capacity)
-    ds_mask, sid, _ = window_candidates(lo, hi, surf, occ, t_lo, t_hi, win)
-    candidates = jnp.concatenate([dd_mask, ds_mask])
+    ds_mask, sid, _ = window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"], win)
+    candidates = jnp.concatenate([c["dd_mask"], ds_mask])
     n = candidates.shape[0]
-    _, _, n_pairs, n_hits = _narrow_phase(
-        candidates, sid, jnp.concatenate([corners, t_points[terrain.cell_points]]),
-        jnp.concatenate([body.cell_points, terrain.cell_points + pm]),
-        jnp.concatenate([body.cell_side_surface, terrain.cell_side_surface]), fd_vel,
-        n_dd=dd_mask.shape[0], win=win, cr=capacity.cells, pairs=2 * n, contacts=8 * n)
+    _, _, n_pairs, n_hits = _narrow_phase(candidates, sid, c["cell_corners"], c["all_cells"], c["all_sides"], fd_vel,
+                                          n_dd=c["dd_mask"].shape[0], win=win, cr=capacity.cells, pairs=2 * n,
+                                          contacts=8 * n)
+    lo, hi = c["lo"], c["hi"]
     span = jnp.floor(exact_div(hi, 0.1)).astype(jnp.int32) - jnp.floor(exact_div(lo, 0.1)).astype(jnp.int32)
-    return n_pairs, n_hits, jnp.max(jnp.where(surf[:, None], span, 0))
+    return n_pairs, n_hits, jnp.max(jnp.where(c["surf"][:, None], span, 0))
 
 
 def instability(overlap: jnp.ndarray, body: SimBody) -> jnp.ndarray:
