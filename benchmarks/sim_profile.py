@@ -61,7 +61,7 @@ def main(argv=None):
             setattr(physics, k, v)
         try:
             _, measure, timed = prepare_misco(a.task, a.batch, "float64", bodies, a.steps, 0)
-            rows[name] = timed / statistics.median(measure() for _ in range(a.repeats))
+            rows[name] = statistics.median(n / t for t, n in (measure() for _ in range(a.repeats)))
         finally:
             for k, v in saved.items():
                 setattr(physics, k, v)

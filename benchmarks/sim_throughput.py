@@ -2,10 +2,15 @@
 
     python benchmarks/sim_throughput.py --task Walker-v0 --batch 100 --precision float64 --json
 
+    python benchmarks/sim_throughput.py --task all --devices 1        # the nine tasks, one device
+    python benchmarks/sim_throughput.py --sweep --devices 1 --task Walker-v0   # B = 1 ... 4096, both precisions
+
 One env step is 30 substeps. Every env in the batch runs the same body (or --bodies), with uniform
 random actions in [0.6, 1.6] drawn from a fixed seed inside the compiled loop. Compile time is
-measured separately and not counted in the rate; at least --steps env steps are timed after a
-warm-up call. With --json the last line on stdout is one JSON object. Results are also merged into
+measured separately and not counted in the rate. After a warm-up call, each row is timed for at least
+--seconds of wall time (default 10) and at least --steps env steps per env, split over --repeats
+measurements that alternate with EvoGym's (one env, the same body, in this process); the medians are
+reported. With --json the last line on stdout is one JSON object. Results are also merged into
 benchmarks/results/sim_throughput.json (keyed by machine, task, batch, precision, devices and processes).
 
 --devices N (default: one per core) splits the batch over N XLA host devices of this one process
@@ -40,6 +45,7 @@ import numpy as np  # noqa: E402
 from benchmarks.common import machine_name, write_result  # noqa: E402
 from misco_jax.sharding import shard_batch, split_over_devices  # noqa: E402
 
+SWEEP_BATCHES = (1, 25, 100, 400, 1000, 4096)
 DEFAULT_BODY = [[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]]
 
 
@@ -83,7 +89,7 @@ def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, see
         local = jax.local_devices()[:devices]
         keys, states, params = shard_batch(keys, 0, local), shard_batch(states, 0, local), shard_batch(
             params, env.batch_axes(), local)
-    per_call = 50
+    per_call = max(1, min(50, 20_000 // batch))  # env steps per compiled call: a call stays ~20k env steps
     calls = max(1, -(-steps // per_call))
     runner = make_runner(env, per_call, devices)
     t0 = time.perf_counter()
@@ -92,13 +98,18 @@ def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, see
     carry = list(compiled(keys, states, params))  # warm-up
     jax.block_until_ready(carry[2])
 
-    def measure() -> float:
-        """Seconds for `calls` calls of `per_call` steps for every env of the batch."""
+    def measure(seconds: float = 0.0) -> tuple[float, int]:
+        """(seconds, env steps) of at least `calls` calls of `per_call` steps for every env of the batch,
+        and of more calls until at least `seconds` of wall time have passed."""
         t0 = time.perf_counter()
-        for _ in range(calls):
+        done = 0
+        while done < calls or time.perf_counter() - t0 < seconds:
             carry[0], carry[1], total = compiled(carry[0], carry[1], params)
+            done += 1
+            if done >= calls:
+                jax.block_until_ready(total)
         jax.block_until_ready(total)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, batch * per_call * done
 
     return compile_s, measure, batch * per_call * calls
 
@@ -107,8 +118,11 @@ def _process_main(conn, task, batch, precision, bodies, steps, seed):
     """One process of a --processes run: compile, then time a measurement whenever the parent asks."""
     compile_s, measure, timed = prepare_misco(task, batch, precision, bodies, steps, seed)
     conn.send((compile_s, timed))
-    while conn.recv() == "measure":
-        conn.send(measure())
+    while True:
+        msg = conn.recv()
+        if msg == "stop":
+            break
+        conn.send(measure(msg))
 
 
 def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int, seed: int, processes: int):
@@ -128,10 +142,11 @@ def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int,
         procs.append(proc)
     ready = [p.recv() for p in pipes]
 
-    def measure() -> float:
+    def measure(seconds: float = 0.0) -> tuple[float, int]:
         for p in pipes:
-            p.send("measure")
-        return max(p.recv() for p in pipes)
+            p.send(seconds)
+        out = [p.recv() for p in pipes]
+        return max(t for t, _ in out), sum(n for _, n in out)
 
     def close():
         for p in pipes:
@@ -159,13 +174,16 @@ def prepare_evogym(task: str, body, steps: int, seed: int):
     n = env.action_space.shape[0]
     actions = rng.uniform(0.6, 1.6, size=(steps, n))
 
-    def measure() -> float:
+    def measure(seconds: float = 0.0) -> float:
+        """Env steps/s over at least `steps` steps and at least `seconds` of wall time."""
         t0 = time.perf_counter()
-        for t in range(steps):
-            _, _, terminated, truncated, _ = env.step(actions[t])
+        t = 0
+        while t < steps or time.perf_counter() - t0 < seconds:
+            _, _, terminated, truncated, _ = env.step(actions[t % steps])
+            t += 1
             if terminated or truncated:
                 env.reset()
-        return steps / (time.perf_counter() - t0)
+        return t / (time.perf_counter() - t0)
 
     return measure
 
@@ -180,6 +198,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--repeats", type=int, default=3,
                     help="alternating measurements of misco-jax and EvoGym; medians are reported")
+    ap.add_argument("--seconds", type=float, default=10.0,
+                    help="wall time each row of misco-jax is timed for, in all, split over the repeats (EvoGym "
+                         "gets a third of it per repeat)")
+    ap.add_argument("--sweep", action="store_true",
+                    help="batches 1, 25, 100, 400, 1000 and 4096 in float64 and float32 (overrides --batch and "
+                         "--precision)")
     ap.add_argument("--processes", type=int, default=1,
                     help="split each batch over this many processes, timed side by side (default 1)")
     ap.add_argument("--devices", type=int, default=None,
@@ -189,8 +213,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-record", action="store_true", help="do not write benchmarks/results/")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
-    if a.steps <= 0 or a.repeats <= 0 or a.processes <= 0 or any(b <= 0 for b in a.batch):
-        ap.error("--steps, --repeats, --processes and --batch must be positive")
+    if a.steps <= 0 or a.repeats <= 0 or a.processes <= 0 or a.seconds < 0 or any(b <= 0 for b in a.batch):
+        ap.error("--steps, --repeats, --processes and --batch must be positive, --seconds not negative")
     if any(b < a.processes for b in a.batch):
         ap.error("every --batch must hold at least one env per process")
     if a.devices is None:
@@ -199,42 +223,48 @@ def main(argv=None) -> dict:
         ap.error(f"--devices must be between 1 and {len(jax.local_devices())} (the local devices)")
     if a.devices > 1 and a.processes > 1:
         ap.error("--devices and --processes cannot both be above 1")
-    if any(b % a.devices for b in a.batch):
-        ap.error(f"every --batch must be a multiple of --devices ({a.devices})")
     bodies = [DEFAULT_BODY]
     if a.bodies:
         text = open(a.bodies).read() if os.path.isfile(a.bodies) else a.bodies
         bodies = json.loads(text)
     tasks = list(misco_jax.TASKS) if a.task == "all" else [a.task]
+    runs = ([(b, p) for p in ("float64", "float32") for b in SWEEP_BATCHES] if a.sweep
+            else [(b, a.precision) for b in a.batch])
+    if any(b % a.devices for b, _ in runs):
+        ap.error(f"every batch must be a multiple of --devices ({a.devices})"
+                 + ("; the sweep's batches 1 and 25 need --devices 1" if a.sweep else ""))
     rows = []
     fma = "xla_cpu_max_isa" not in os.environ.get("XLA_FLAGS", "")  # XLA may emit FMAs (same results)
+    per_repeat = a.seconds / a.repeats
     for task in tasks:
         evogym = None if a.no_evogym else prepare_evogym(task, bodies[0], 500, a.seed)
-        for batch in a.batch:
+        for batch, precision in runs:
             if a.processes == 1:
-                compile_s, measure, timed = prepare_misco(task, batch, a.precision, bodies, a.steps, a.seed,
+                compile_s, measure, timed = prepare_misco(task, batch, precision, bodies, a.steps, a.seed,
                                                           a.devices)
             else:
-                compile_s, measure, timed = prepare_processes(task, batch, a.precision, bodies, a.steps, a.seed,
+                compile_s, measure, timed = prepare_processes(task, batch, precision, bodies, a.steps, a.seed,
                                                               a.processes)
-            ours, theirs = [], []
+            ours, theirs, wall, counted = [], [], 0.0, 0
             for _ in range(a.repeats):  # alternate, so that load on the shared machine hits both alike
-                ours.append(timed / measure())
+                seconds, steps = measure(per_repeat)
+                ours.append(steps / seconds)
+                wall, counted = wall + seconds, counted + steps
                 if evogym is not None:
-                    theirs.append(evogym())
+                    theirs.append(evogym(per_repeat / 3))
             if hasattr(measure, "close"):
                 measure.close()
-            row = {"task": task, "batch": batch, "precision": a.precision, "device": jax.devices()[0].platform,
+            row = {"task": task, "batch": batch, "precision": precision, "device": jax.devices()[0].platform,
                    "machine": machine_name(), "fma": fma, "devices": a.devices,
                    "processes": a.processes, "env_steps_per_s": statistics.median(ours),
-                   "compile_s": compile_s, "timed_env_steps_per_repeat": timed, "repeats": a.repeats,
+                   "compile_s": compile_s, "timed_s": wall, "timed_env_steps": counted, "repeats": a.repeats,
                    "env_steps_per_s_all": ours}
             if theirs:
                 row["evogym_env_steps_per_s"] = statistics.median(theirs)
                 row["evogym_env_steps_per_s_all"] = theirs
                 row["ratio"] = row["env_steps_per_s"] / row["evogym_env_steps_per_s"]
             rows.append(row)
-            print(f"{task:18s} batch {batch:6d} {a.precision} {a.devices} device(s) x{a.processes} process(es): {row['env_steps_per_s']:10.0f} env steps/s "
+            print(f"{task:18s} batch {batch:6d} {precision} {a.devices} device(s) x{a.processes} process(es): {row['env_steps_per_s']:10.0f} env steps/s "
                   f"(compile {compile_s:.1f} s)"
                   + (f", EvoGym {row['evogym_env_steps_per_s']:.0f}/s, ratio {row['ratio']:.2f}" if theirs else ""),
                   file=sys.stderr, flush=True)

@@ -239,6 +239,24 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, fd_vel, *
     return contact, (n_pairs > pairs) | (n_hits > contacts), n_pairs, n_hits
 
 
+# margin of the corner-in-box test, far above the rounding of the narrow phase's cross products
+REACH_MARGIN = 1e-5
+
+
+def reach(corners, lo, hi, shared):
+    """(Cd, Cd) whether some corner of cell i, not shared with cell j, lies in j's box widened by
+    REACH_MARGIN; corners (Cd, 4, 2), boxes (Cd, 2), shared (Cd, 4, Cd) from the body.
+
+    The narrow phase makes a contact only where a corner of one cell, not shared with the other, lies
+    in the other cell (model §4.2), hence in its box. A pair in which neither cell reaches the other
+    produces no corner hit, and dropping it leaves the order of every other hit unchanged, so the forces
+    keep their bits. Adjacent cells of one body always overlap as boxes but rarely reach each other:
+    on Walker-v0 this leaves about 1 directed pair per substep of the 79 the box test keeps."""
+    c = corners[:, :, None, :]  # (Cd, 4, 1, 2)
+    inside = jnp.all((c >= lo[None, None] - REACH_MARGIN) & (c <= hi[None, None] + REACH_MARGIN), axis=-1)
+    return jnp.any(inside & ~shared, axis=1)
+
+
 def window_candidates(lo, hi, surf, occ, t_lo, t_hi, win: int):
     """Moving cells against terrain cells: a win x win window of world voxels anchored at each moving
     cell's floor(lo / 0.1) - 1 (model §4.9). Returns the (Cd * win * win,) box-overlap mask, the window's
@@ -350,9 +368,11 @@ def _contact_inputs(pos: jnp.ndarray, body: SimBody, terrain: Terrain, layout) -
     box = (lo[:, None, :] <= hi[None, :, :]) & (hi[:, None, :] >= lo[None, :, :])
     overlap = jnp.all(jnp.concatenate([box, (surf[:, None] & surf[None, :])[..., None]], axis=-1), axis=-1)
     iu, ju = np.triu_indices(cd, k=1)
+    r = reach(corners, lo, hi, body.cell_shared)
+    touch = overlap & (r | r.T)
     return dict(
         lo=lo, hi=hi, surf=surf, overlap=overlap,
-        dd_mask=overlap.reshape(-1)[jnp.asarray(iu * cd + ju, dtype=jnp.int32)],  # unordered pairs i < j
+        dd_mask=touch.reshape(-1)[jnp.asarray(iu * cd + ju, dtype=jnp.int32)],  # unordered pairs i < j
         # every cell's corner positions, gathered once: pairs then copy a cell's 4 corners in one slice
         cell_corners=jnp.concatenate([corners, t_points[terrain.cell_points]]),
         all_cells=jnp.concatenate([body.cell_points, terrain.cell_points + pm]),

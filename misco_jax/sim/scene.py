@@ -31,10 +31,10 @@ class Capacity:
 
     height: int = 5
     width: int = 5
-    pairs: int = 192
-    contacts: int = 48
+    pairs: int = 64
+    contacts: int = 64
     window: int = 4
-    fast_pairs: int = 128
+    fast_pairs: int = 32
     fast_contacts: int = 16
 
     def __post_init__(self):
@@ -96,6 +96,7 @@ class SimBody:
     cell_points: jnp.ndarray  # (Cd, 4) int32 mobile point ids TL, TR, BR, BL
     cell_side_surface: jnp.ndarray  # (Cd, 4) bool
     cell_surface: jnp.ndarray  # (Cd,) bool surface cells of real cells
+    cell_shared: jnp.ndarray  # (Cd, 4, Cd) bool corner k of cell i is a point of cell j
     wave_partner: jnp.ndarray  # (Wn, Pm) int32 each point's partner in the wave's item (itself if none)
     wave_has: jnp.ndarray  # (Wn, Pm) bool point belongs to an item of the wave
     n_waves: jnp.ndarray  # () int32
@@ -237,6 +238,9 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
         wave_partner[wv, a], wave_partner[wv, b] = b, a
         wave_has[wv, a] = wave_has[wv, b] = True
 
+    cell_shared = np.any(cell_points[:, :, None, None] == cell_points[None, None, :, :], axis=-1)
+    cell_shared &= (cell_surface[:, None, None] & cell_surface[None, None, :])  # padding cells share nothing
+
     rc = robot.cell_rc
     surf = robot.cell_surface
     unstable = np.zeros((cr, cr), dtype=bool)
@@ -257,6 +261,7 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
         edge_points=edge_points, edge_rest=edge_rest, edge_stiffness=edge_k, edge_mask=edge_mask,
         edge_actuators=edge_act, point_edges=point_edges, point_edge_sign=point_sign,
         cell_points=cell_points, cell_side_surface=cell_side_surface, cell_surface=cell_surface,
+        cell_shared=cell_shared,
         wave_partner=wave_partner, wave_has=wave_has, n_waves=np.int32(n_waves),
         unstable_pairs=unstable, n_surface=np.int32(surf.sum()), actuator_mask=act_mask,
         n_actuators=np.int32(len(robot.actuator_cells)), grid=padded_grid,
