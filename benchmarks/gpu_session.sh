@@ -1,13 +1,14 @@
 #!/usr/bin/env bash
-# The GPU checks of issues 2-5 as one device call (about 8 minutes on an H100), for a session that is
-# lent a GPU. From the repository root, after downloading the wheels the GPU image lacks into .whl/
+# The GPU checks as one device call (about 8 minutes on an H100), for a session that is lent a GPU.
+# From the repository root, after downloading the wheels the GPU image lacks into .whl/
 # (DEVELOPERS.md, "GPU sessions"):
 #   device run, carry [".whl"], command "bash benchmarks/gpu_session.sh", timeout_s 590
 # It installs the wheels, then records into benchmarks/results/ (rows name the GPU) and copies those
 # files to $OUT:
-#   1. simulator throughput, Walker-v0, 4096 and 16384 envs, float32 then float64 (issue 2);
-#   2. population PPO at the paper's population, 25 bodies per task for 10 updates on each g1 task,
-#      extrapolated (and labelled so) to 1,001 updates and to a MISCO generation (issues 3-5).
+#   1. simulator throughput, Walker-v0, 4,096, 16,384 and 65,536 envs, float32 then float64, each row
+#      timed for 10 s (sim_throughput.py --seconds);
+#   2. population PPO at the paper's population, 25 bodies for 10 updates on Walker-v0 (then Climber
+#      and DownStepper while the call has time left), extrapolated (and labelled so) to 1,001 updates.
 # QUICK=1 runs the same steps at toy sizes, recording nothing, to check the script on a CPU.
 set -uo pipefail
 cd "$(dirname "$0")/.."
@@ -23,14 +24,15 @@ OUT=${OUT:-/tmp/gpu_session_out}
 mkdir -p "$OUT"
 python3 -c "import misco_jax, jax; print('devices:', jax.devices())" || exit 1
 
-if [ "${QUICK:-0}" = 1 ]; then BATCHES="8 16"; POP=2; UPDATES=1; STEPS=20; RECORD=--no-record; DEADLINE=100000
-else BATCHES="4096 16384"; POP=25; UPDATES=10; STEPS=200; RECORD=; fi
+if [ "${QUICK:-0}" = 1 ]; then BATCHES="8 16"; POP=2; UPDATES=1; STEPS=20; SECONDS_PER_ROW=0; RECORD=--no-record
+  DEADLINE=100000
+else BATCHES="4096 16384 65536"; POP=25; UPDATES=10; STEPS=20; SECONDS_PER_ROW=10; RECORD=; fi
 
 # each step has its own time limit, and the later PPO tasks run only while the call has time left
-T_SIM=${T_SIM:-200}; T_PPO=${T_PPO:-150}
+T_SIM=${T_SIM:-170}; T_PPO=${T_PPO:-120}
 for precision in float32 float64; do
   timeout $T_SIM python3 benchmarks/sim_throughput.py --task Walker-v0 --batch $BATCHES --precision $precision \
-    --steps $STEPS --repeats 3 --no-evogym $RECORD 2>&1 | grep -v "warp"
+    --steps $STEPS --repeats 3 --seconds $SECONDS_PER_ROW --no-evogym $RECORD 2>&1 | grep -v "warp"
 done
 for task in Walker-v0 Climber-v0 DownStepper-v0; do
   if [ $((SECONDS + T_PPO)) -gt ${DEADLINE:-560} ]; then echo "skipping $task: the call would run out of time"; continue; fi

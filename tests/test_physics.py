@@ -114,3 +114,50 @@ def test_compact_returns_the_first_true_indices_in_order():
             assert k == m.sum()  # the true count, also past the capacity (the overflow test reads it)
             np.testing.assert_array_equal(got[:len(want)], want)
             assert np.all(got[len(want):] == 0)
+
+
+def test_reach_filter_drops_only_pairs_without_contacts():
+    """The corner-in-box filter (physics.reach) must keep every pair that makes a contact: the forces
+    with and without it are the same bits, on landings (Jumper) and robot-package contact (Carrier),
+    and it must actually drop pairs (adjacent cells of one body)."""
+    from misco_jax.sim.body import sample_robot
+    rng = np.random.default_rng(3)
+    dropped = 0
+    for task in ("Jumper-v0", "Carrier-v0"):
+        env = misco_jax.make(task)
+        bodies = [sample_robot(rng) for _ in range(3)]
+        params = env.make_batch_params(bodies)
+        keys = jax.random.split(jax.random.PRNGKey(1), len(bodies))
+        _, state = jax.vmap(env.reset, in_axes=(0, env.batch_axes()))(keys, params)
+
+        def rollout(st, body, key):
+            def one(s, k):
+                a = jax.random.uniform(k, (env.action_size,), minval=0.6, maxval=1.6)
+                _, s, *_ = env.step_no_reset(s, a, params.replace(body=body))
+                return s, s.sim
+            return jax.lax.scan(one, st, jax.random.split(key, 40))[1]
+
+        sims = jax.jit(jax.vmap(rollout))(state, params.body, keys)
+
+        def both(pos, fd, body):
+            cap = env.capacity
+            c = physics._contact_inputs(pos, body, params.terrain, 0)
+            ds, sid, _ = physics.window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"],
+                                                   cap.window)
+            iu, ju = np.triu_indices(c["overlap"].shape[0], k=1)
+            unfiltered = c["overlap"].reshape(-1)[jnp.asarray(iu * c["overlap"].shape[0] + ju)]
+            out = []
+            for dd in (c["dd_mask"], unfiltered):
+                cand = jnp.concatenate([dd, ds])
+                n = cand.shape[0]
+                out.append(physics._narrow_phase(cand, sid, c["cell_corners"], c["all_cells"], c["all_sides"], fd,
+                                                 n_dd=dd.shape[0], win=cap.window, cr=cap.cells, pairs=2 * n,
+                                                 contacts=8 * n)[0])
+            return out[0], out[1], jnp.sum(unfiltered) - jnp.sum(c["dd_mask"])
+
+        f = jax.jit(jax.vmap(jax.vmap(both, in_axes=(0, 0, None))))
+        kept, every, n_dropped = f(sims.pos, sims.fd_vel, params.body)
+        np.testing.assert_array_equal(np.asarray(kept), np.asarray(every))
+        assert np.abs(np.asarray(every)).sum() > 0  # contacts happened
+        dropped += int(np.asarray(n_dropped).sum())
+    assert dropped > 0

@@ -19,9 +19,10 @@ POINT_DEGREE = 8  # a point is shared by at most 4 cells: 4 sides + 4 diagonals
 class Capacity:
     """Static sizes of one compiled program: the largest body box and the contact buffers.
 
-    Contact runs in up to three tiers per substep, each only when some env of the batch needs it:
-    buffers of `fast_pairs` directed cell pairs and `fast_contacts` corner hits; then `pairs` and
-    `contacts`; then buffers that hold every candidate (all cell pairs whose boxes overlap, both
+    Contact keeps the cell pairs in which a corner of one cell lies in the other's box
+    (`physics.reach`), then runs in up to three tiers per substep, each only when some env of the
+    batch needs it: buffers of `fast_pairs` directed cell pairs and `fast_contacts` corner hits; then
+    `pairs` and `contacts`; then buffers that hold every candidate (all those cell pairs, both
     directions, all four corners each) over a terrain window two voxels wider. No buffer can
     overflow; the sizes only set the speed, never the results (the same bits in every tier).
     `window` is the side, in voxels, of the terrain lookup window around each moving cell; the last
