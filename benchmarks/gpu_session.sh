@@ -40,4 +40,6 @@ for task in Walker-v0 Climber-v0 DownStepper-v0; do
     2>&1 | grep -v "warp"
 done
 cp benchmarks/results/sim_throughput.json benchmarks/results/ppo_population.json "$OUT"/
-nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv 2>/dev/null | tee "$OUT/nvidia-smi.txt"
+if command -v nvidia-smi >/dev/null; then  # absent on a CPU (QUICK=1)
+  nvidia-smi --query-gpu=name,memory.used,memory.total --format=csv 2>/dev/null | tee "$OUT/nvidia-smi.txt"
+fi
