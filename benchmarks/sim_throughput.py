@@ -78,7 +78,7 @@ def make_runner(env, steps_per_call: int, devices: int = 1):
 
 def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, seed: int, devices: int = 1):
     """Compile the batched rollout, split over `devices` host devices; returns (compile seconds, a
-    function timing one measurement, env steps per measurement)."""
+    function timing one measurement: (seconds, env steps))."""
     env = misco_jax.make(task, precision=precision)
     body_list = [bodies[i % len(bodies)] for i in range(batch)]
     params = env.make_batch_params(body_list)
@@ -106,18 +106,18 @@ def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, see
         while done < calls or time.perf_counter() - t0 < seconds:
             carry[0], carry[1], total = compiled(carry[0], carry[1], params)
             done += 1
-            if done >= calls:
+            if done >= calls:  # past the minimum, wait for each call, so the clock sees finished work
                 jax.block_until_ready(total)
         jax.block_until_ready(total)
         return time.perf_counter() - t0, batch * per_call * done
 
-    return compile_s, measure, batch * per_call * calls
+    return compile_s, measure
 
 
 def _process_main(conn, task, batch, precision, bodies, steps, seed):
     """One process of a --processes run: compile, then time a measurement whenever the parent asks."""
-    compile_s, measure, timed = prepare_misco(task, batch, precision, bodies, steps, seed)
-    conn.send((compile_s, timed))
+    compile_s, measure = prepare_misco(task, batch, precision, bodies, steps, seed)
+    conn.send(compile_s)
     while True:
         msg = conn.recv()
         if msg == "stop":
@@ -126,7 +126,7 @@ def _process_main(conn, task, batch, precision, bodies, steps, seed):
 
 
 def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int, seed: int, processes: int):
-    """The batch split over `processes` spawned processes; returns (compile s, measure -> seconds, steps).
+    """The batch split over `processes` spawned processes; returns (compile s, measure -> (seconds, steps)).
 
     Each process gets its own seed offset, so the processes do not replay identical random actions."""
     import multiprocessing
@@ -155,7 +155,7 @@ def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int,
             proc.join(timeout=30)
 
     measure.close = close
-    return max(c for c, _ in ready), measure, sum(t for _, t in ready)
+    return max(ready), measure
 
 
 def prepare_evogym(task: str, body, steps: int, seed: int):
@@ -240,10 +240,10 @@ def main(argv=None) -> dict:
         evogym = None if a.no_evogym else prepare_evogym(task, bodies[0], 500, a.seed)
         for batch, precision in runs:
             if a.processes == 1:
-                compile_s, measure, timed = prepare_misco(task, batch, precision, bodies, a.steps, a.seed,
+                compile_s, measure = prepare_misco(task, batch, precision, bodies, a.steps, a.seed,
                                                           a.devices)
             else:
-                compile_s, measure, timed = prepare_processes(task, batch, precision, bodies, a.steps, a.seed,
+                compile_s, measure = prepare_processes(task, batch, precision, bodies, a.steps, a.seed,
                                                               a.processes)
             ours, theirs, wall, counted = [], [], 0.0, 0
             for _ in range(a.repeats):  # alternate, so that load on the shared machine hits both alike

@@ -97,7 +97,8 @@ class SimBody:
     cell_points: jnp.ndarray  # (Cd, 4) int32 mobile point ids TL, TR, BR, BL
     cell_side_surface: jnp.ndarray  # (Cd, 4) bool
     cell_surface: jnp.ndarray  # (Cd,) bool surface cells of real cells
-    cell_shared: jnp.ndarray  # (Cd, 4, Cd) bool corner k of cell i is a point of cell j
+    cell_shared: jnp.ndarray  # (Cd, 4, Cd) bool corner k of cell i is a point of cell j (host-built:
+    # comparing point ids every substep cost 3-5 us per env substep more)
     wave_partner: jnp.ndarray  # (Wn, Pm) int32 each point's partner in the wave's item (itself if none)
     wave_has: jnp.ndarray  # (Wn, Pm) bool point belongs to an item of the wave
     n_waves: jnp.ndarray  # () int32
