@@ -28,6 +28,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import misco_jax  # noqa: E402
+
+misco_jax.configure(x64=True)  # before any JAX computation: float64 host code, XLA-CPU flags
 from benchmarks.common import machine_name, write_result  # noqa: E402
 from misco_jax.sim import physics  # noqa: E402
 from misco_jax.sim.body import sample_robot  # noqa: E402

@@ -29,7 +29,9 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import misco_jax  # noqa: E402  (sets the XLA flags before JAX starts)
+import misco_jax  # noqa: E402
+
+misco_jax.configure(x64=True)  # before any JAX computation: float64 host code, XLA-CPU flags
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 

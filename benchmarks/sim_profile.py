@@ -16,7 +16,9 @@ import sys
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import misco_jax  # noqa: E402,F401
+import misco_jax  # noqa: E402
+
+misco_jax.configure(x64=True)  # before any JAX computation: float64 host code, XLA-CPU flags
 import jax.numpy as jnp  # noqa: E402
 
 from benchmarks.common import machine_name, write_result  # noqa: E402

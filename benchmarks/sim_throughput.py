@@ -37,7 +37,9 @@ if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", "")
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
                                + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
 
-import misco_jax  # noqa: E402  (sets the XLA flags before JAX starts)
+import misco_jax  # noqa: E402
+
+misco_jax.configure(x64=True)  # before any JAX computation: float64 host code, XLA-CPU flags
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402

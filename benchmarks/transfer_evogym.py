@@ -17,6 +17,8 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 import misco_jax  # noqa: E402
+
+misco_jax.configure(x64=True)  # before any JAX computation: float64 host code, XLA-CPU flags
 from benchmarks.common import machine_name, write_result  # noqa: E402
 
 

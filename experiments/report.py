@@ -14,6 +14,7 @@ import textwrap
 
 import numpy as np
 
+import misco_jax
 from misco_jax import metrics, viz
 from misco_jax.io import atomic_write_bytes
 
@@ -632,6 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    misco_jax.configure(x64=True)  # before any JAX computation: float64 host code, XLA-CPU flags
     try:
         report = make_report(args.runs, args.out, band=args.band, include_ablations=args.include_ablations)
     except ReportError as e:

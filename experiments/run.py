@@ -9,7 +9,7 @@ import os
 import sys
 import time
 
-import misco_jax  # noqa: F401  (x64 and XLA flags before JAX starts)
+import misco_jax
 import jax
 import numpy as np
 
@@ -119,10 +119,11 @@ def default_out(algo: str, tasks: str, config, seed: int) -> str:
     return os.path.join("runs", f"{algo}-{name}-seed{seed}")
 
 
-def use_compilation_cache() -> None:
+def configure_process() -> None:
+    """The command lines' JAX options (misco_jax.configure): the persistent compilation cache
+    (MISCO_JAX_CACHE), float64 for their own host code, and XLA-CPU's YNNPACK fusions off."""
     cache = os.environ.get("MISCO_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "misco_jax", "jax"))
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    misco_jax.configure(compilation_cache=cache, min_compile_secs=1.0, x64=True)
 
 
 # ------------------------------------------------------------------------------------------- run directory
@@ -361,7 +362,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         parser.error(str(e))
     out = args.out or default_out(args.algo, args.tasks, config, args.seed)
-    use_compilation_cache()
+    configure_process()
     try:
         run = Run(out, config, args.preset, args.seed, args.resume)
     except RunError as e:

@@ -17,11 +17,11 @@ import os
 import sys
 import time
 
-import misco_jax  # noqa: F401  (x64 and XLA flags before JAX starts)
+import misco_jax  # noqa: F401
 import jax
 
 from experiments.run import (PRESETS, Run, RunError, add_workers_flag, build_config, print_summary,
-                             use_compilation_cache, worker_pool)
+                             configure_process, worker_pool)
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.misco import GROUPS
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     if len(set(args.seeds)) != len(args.seeds):
         parser.error(f"seeds repeat: {args.seeds}")
     primary = jax.process_index() == 0
-    use_compilation_cache()
+    configure_process()
     runs = []
     try:
         for algo, group, seed, name in run_names(algos, groups, args.seeds):

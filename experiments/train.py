@@ -7,7 +7,7 @@ import os
 import sys
 import time
 
-import misco_jax  # noqa: F401  (x64 and XLA flags before JAX starts)
+import misco_jax
 import jax
 import numpy as np
 
@@ -59,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> list[dict]:
     args = build_parser().parse_args(argv)
+    misco_jax.configure(x64=True)  # before any JAX computation: float64 host code, XLA-CPU flags
     try:
         bodies = parse_bodies(args.bodies)
         config = PPOConfig(num_updates=args.updates, eval_interval=args.eval_interval, protocol=args.protocol,

@@ -3,12 +3,12 @@ import os
 
 import pytest
 
-import misco_jax  # noqa: F401  (sets x64 and the XLA CPU flags before JAX starts)
-import jax
+import misco_jax
 
 _CACHE = os.environ.get("MISCO_JAX_TEST_CACHE", os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache"))
-jax.config.update("jax_compilation_cache_dir", _CACHE)
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+# The cache and the XLA-CPU flags; x64 stays off, JAX's default, as a user has it: the library enables
+# float64 where it needs it, and tests that compare internals at float64 enable it themselves.
+misco_jax.configure(compilation_cache=_CACHE, min_compile_secs=0.5)
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
 

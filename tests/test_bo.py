@@ -72,7 +72,7 @@ def test_expected_improvement_closed_form():
         return s * (u * cdf + pdf)
 
     for m, s in [(0.0, 1.0), (-0.3, 0.2), (1.5, 0.7), (0.1, 1e-12)]:
-        got = float(gp.expected_improvement(jnp.array(m), jnp.array(s), 0.2, 0.01))
+        got = float(gp.expected_improvement(np.float64(m), np.float64(s), 0.2, 0.01))
         assert got == pytest.approx(ei_ref(m, max(s, 1e-10), 0.2, 0.01), rel=1e-9, abs=1e-300)
     # minimisation: a lower predicted cost has the larger EI
     assert float(gp.expected_improvement(-1.0, 0.5, 0.0)) > float(gp.expected_improvement(1.0, 0.5, 0.0))

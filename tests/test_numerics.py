@@ -1,8 +1,4 @@
 """The simulator's exact arithmetic (misco_jax.sim.numerics) rounds like unfused C on this machine's ISA."""
-import os
-import subprocess
-import sys
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -42,9 +38,10 @@ def test_tanh_follows_the_c_library():
     x = np.concatenate([x, [0.0, -0.0, 1.0, -1.0, 22.0, np.log(2) / 2, 1.5 * np.log(2), np.inf, -np.inf]])
     with jax.enable_x64(True):
         got = np.asarray(jax.jit(nm.tanh)(x))
+        negated = np.asarray(jax.jit(nm.tanh)(-x))
     np.testing.assert_array_equal(got[-2:], [1.0, -1.0])
     assert np.signbit(got[np.nonzero(x == 0)[0][1]])  # -0 stays -0
-    np.testing.assert_array_equal(got, -np.asarray(jax.jit(nm.tanh)(-x)))  # odd, bit for bit
+    np.testing.assert_array_equal(got, -negated)  # odd, bit for bit
     ref = nm.c_library_tanh()
     want = ref(x) if ref is not None else np.tanh(x)
     ulp = np.abs(got - want) / np.spacing(np.maximum(np.abs(want), 1e-300))
@@ -52,9 +49,3 @@ def test_tanh_follows_the_c_library():
     assert ulp.max() <= 4.0
     assert np.mean(got != want) < 0.01
 
-
-def test_import_leaves_the_instruction_set_alone():
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    code = "import os, misco_jax; print(os.environ.get('XLA_FLAGS', ''))"
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert "xla_cpu_max_isa" not in out.stdout

@@ -139,11 +139,8 @@ def test_catcher_layout_from_key_zero_by_default():
 def test_replay_works_without_x64_enabled():
     import jax
     ref = np.load(CASES[0])
-    jax.config.update("jax_enable_x64", False)
-    try:
-        out = _replay(ref)
-    finally:
-        jax.config.update("jax_enable_x64", True)
+    assert not jax.config.jax_enable_x64  # the suite runs in JAX's default configuration
+    out = _replay(ref)
     assert out["robot_pos"].dtype == np.float64
     assert np.abs(out["robot_pos"][:51] - ref["robot_pos"][:51]).max() < 1e-6
 

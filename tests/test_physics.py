@@ -2,12 +2,21 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 import misco_jax
 from misco_jax.sim import physics
 from misco_jax.sim.body import compile_object, rigid_waves
 
 BODY = np.array([[3, 3, 3], [3, 0, 3], [3, 3, 3]])  # a ring: 8 surface cells
+
+
+@pytest.fixture(autouse=True)
+def _x64():
+    """These tests call the simulator's internals, which run in the float64 scope that the env's
+    public methods enter for them (misco_jax.sim.numerics.with_x64); the suite itself keeps x64 off."""
+    with jax.enable_x64(True):
+        yield
 
 
 def test_instability_counts_ordered_non_adjacent_pairs():

@@ -25,7 +25,8 @@ def rollout(keys, params):  # each env draws its actions from its own key, so sl
     mask = jax.vmap(env.action_mask, in_axes=(env.batch_axes(),))(params)
     def one(carry, t):
         states, keys = carry
-        actions = jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, t), mask.shape[1:], env.dtype,
+        # float32 draws: this process keeps JAX's defaults (x64 off), as a user's does
+        actions = jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, t), mask.shape[1:], jnp.float32,
                                                         0.6, 1.6))(keys)
         actions = jnp.where(mask, actions, 1.0)
         keys = jax.vmap(jax.random.fold_in, in_axes=(0, None))(keys, 1)
@@ -34,7 +35,9 @@ def rollout(keys, params):  # each env draws its actions from its own key, so sl
     (states, _), rewards = jax.lax.scan(one, (states, keys), jnp.arange(40))
     return states.sim.pos, rewards.T
 
+assert not jax.config.jax_enable_x64
 one = jax.tree.map(np.asarray, jax.jit(rollout)(keys, params))
+assert one[0].dtype == np.float64
 sharded_params = shard_batch(params, env.batch_axes())
 assert len(sharded_params.body.point_mask.sharding.device_set) == 2
 two = jax.tree.map(np.asarray, jax.jit(rollout)(shard_batch(keys), sharded_params))

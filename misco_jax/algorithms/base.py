@@ -28,6 +28,7 @@ import numpy as np
 
 from misco_jax.rl.config import PPOConfig
 from misco_jax.sharding import to_host
+from misco_jax.sim.numerics import with_x64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,10 +86,18 @@ class Proposal:
 
 
 class Algorithm(abc.ABC):
-    """A design algorithm for `config.tasks`. Subclasses implement init, ask and tell."""
+    """A design algorithm for `config.tasks`. Subclasses implement init, ask and tell, which run with
+    JAX's 64-bit types on (`with_x64`, applied to each subclass's own methods): the pool's fitness and
+    the models' float64 statistics stay float64 whatever the caller's configuration."""
 
     def __init__(self, config):
         self.config = config
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        for name in ("init", "ask", "tell"):
+            if name in cls.__dict__:
+                setattr(cls, name, with_x64(cls.__dict__[name]))
 
     @abc.abstractmethod
     def init(self, key):

@@ -6,6 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from misco_jax.sim.numerics import with_x64
+
 
 @struct.dataclass
 class Pool:
@@ -22,6 +24,7 @@ class Pool:
         return int(self.fitness.shape[1])
 
 
+@with_x64
 def empty_pool(num_tasks: int, capacity: int, shape=(5, 5)) -> Pool:
     return Pool(bodies=jnp.zeros((num_tasks, capacity) + tuple(shape), jnp.int8),
                 fitness=jnp.zeros((num_tasks, capacity), jnp.float64),
@@ -29,6 +32,7 @@ def empty_pool(num_tasks: int, capacity: int, shape=(5, 5)) -> Pool:
                 count=jnp.zeros(num_tasks, jnp.int32))
 
 
+@with_x64
 def add_to_pool(pool: Pool, task: int, bodies: np.ndarray, fitness: np.ndarray, generation: int) -> Pool:
     """Host-side append of one task's evaluated generation (raises if the pool is full)."""
     n = len(bodies)
@@ -57,6 +61,7 @@ def batch_slots(max_batch: int, pool_capacity: int) -> int:
     return max(1, min(max_batch, pool_capacity // 2))
 
 
+@with_x64
 def ab_select(key, fitness, count, *, max_batch: int, max_elites: int, elites, tau, paper_alpha,
               slots: int | None = None):
     """Indices (slots,) into one task's pool and their mask, as MISCO's code draws a training batch.

@@ -53,11 +53,9 @@ def _worker_init(parent_pid: int, cache_dir: str | None, min_compile_secs: float
     global _PROGRESS_QUEUE
     _PROGRESS_QUEUE = progress_queue
     threading.Thread(target=_watch_parent, args=(parent_pid,), daemon=True).start()
-    import misco_jax  # noqa: F401  (x64 and the XLA CPU flags, before JAX starts)
-    import jax
-    if cache_dir:
-        jax.config.update("jax_compilation_cache_dir", cache_dir)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_compile_secs)
+    import misco_jax
+    # a process of our own, configured like the command line that spawned it (XLA_FLAGS is inherited)
+    misco_jax.configure(compilation_cache=cache_dir or None, min_compile_secs=min_compile_secs, x64=True)
 
 
 def _run_job(task: str, bodies: np.ndarray, ppo, ppo_seed: int, share: float, pad_multiple: int) -> dict:

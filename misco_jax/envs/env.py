@@ -11,7 +11,7 @@ from flax import struct
 
 from misco_jax.envs import observations as ob
 from misco_jax.envs.tasks import INSTABILITY_PENALTY, Snapshot, TaskSpec, catcher_layout, get_task
-from misco_jax.sim.numerics import mul
+from misco_jax.sim.numerics import mul, with_x64
 from misco_jax.sim.physics import SimState, env_substeps
 from misco_jax.sim.scene import Capacity, SimBody, Terrain, build_terrain, compile_body_arrays
 
@@ -42,7 +42,11 @@ class Env:
 
     Observations are padded to `obs_size`: [head, x of P points, y of P points, tail] with P the point
     capacity; `obs_mask(params)` marks the real entries, which in order are EvoGym's observation.
-    Actions are padded to `action_size` (one slot per cell of the capacity box); `action_mask`."""
+    Actions are padded to `action_size` (one slot per cell of the capacity box); `action_mask`.
+
+    Every public method runs with JAX's 64-bit types on (`with_x64`), in either precision, so an env
+    computes the same whether or not the caller enabled x64 (and indices and random draws do not
+    change with it); a float32 env still keeps its state in float32."""
 
     task_name: str = "Walker-v0"
     capacity: Capacity = Capacity()
@@ -93,11 +97,13 @@ class Env:
             return x.astype(self.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
         return jax.tree.map(cast, tree)
 
+    @with_x64
     def make_params(self, body, start=None) -> EnvParams:
         """Params for one body (validated; ValueError names the problem). `start` overrides (x, y)."""
         arrays = compile_body_arrays(body, self.world, self.capacity, start)
         return EnvParams(body=self._cast(SimBody(**arrays)), terrain=self._cast(self.terrain))
 
+    @with_x64
     def make_batch_params(self, bodies) -> EnvParams:
         """Params for a list of bodies: body fields get a leading batch axis, the terrain does not."""
         arrays = [compile_body_arrays(b, self.world, self.capacity) for b in bodies]
@@ -111,6 +117,7 @@ class Env:
         """`in_axes` for vmapping over params from `make_batch_params`."""
         return EnvParams(body=0, terrain=None)
 
+    @with_x64
     def obs_mask(self, params: EnvParams) -> jnp.ndarray:
         head, tail = self.task.head_size, self.task.tail_size
         pts = jnp.arange(self.robot_points) < params.body.n_robot_points
@@ -167,25 +174,30 @@ class Env:
         return EnvState(sim=SimState(pos, zeros, zeros), step=jnp.int32(0), layout=jnp.int32(layout),
                         flips=jnp.int32(0), overflow=jnp.array(False))
 
+    @with_x64
     def draw_layout(self, key) -> jnp.ndarray:
         """Catcher's random offsets (dx in -6..4, then dy in 0..5) from the key; 0 for other tasks."""
         n = self.terrain.layout_offsets.shape[0]
         if n == 1:
             return jnp.int32(0)
         kx, ky = jax.random.split(key)
-        ox = jax.random.randint(kx, (), -6, 5)
-        oy = jax.random.randint(ky, (), 0, 6)
-        return ((ox + 6) * 6 + oy).astype(jnp.int32)
+        # int32 draws: 64-bit random bits, traced here under x64, would not lower in a caller's jit with x64 off
+        ox = jax.random.randint(kx, (), -6, 5, jnp.int32)
+        oy = jax.random.randint(ky, (), 0, 6, jnp.int32)
+        return (ox + 6) * 6 + oy
 
+    @with_x64
     def reset_to_layout(self, layout, params: EnvParams):
         state = self._initial_state(layout, params)
         obs = self._observe(self._snapshot(state.sim, params, layout), state.sim, params)
         return obs, state
 
+    @with_x64
     def reset(self, key, params: EnvParams):
         """(obs, state) at the start of an episode. Catcher's layout is drawn from `key`."""
         return self.reset_to_layout(self.draw_layout(key), params)
 
+    @with_x64
     def step_no_reset(self, state: EnvState, action, params: EnvParams):
         """One env step without auto-reset: (obs, state, reward, terminated, info).
 
@@ -207,6 +219,7 @@ class Env:
         info = {"unstable": aborted, "contact_overflow": new_state.overflow, "nonfinite_action": nonfinite}
         return obs, new_state, reward.astype(self.dtype), terminated, info
 
+    @with_x64
     def step(self, key, state: EnvState, action, params: EnvParams):
         """gymnax-style step with auto-reset: (obs, state, reward, terminated, truncated, info).
 

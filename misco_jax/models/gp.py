@@ -27,6 +27,8 @@ import optax
 import optax.tree_utils as otu
 from flax import struct
 
+from misco_jax.sim.numerics import with_x64
+
 NOISE_BOUNDS = (1e-9, 1e6)  # GPyOpt: Gaussian_noise.constrain_bounded(1e-9, 1e6)
 NOISE_INIT_FACTOR = 0.01  # GPyOpt: noise_var = 0.01 * Y.var() at model creation
 MIN_VARIANCE = 1e-10  # GPyOpt clips predictive variances (and EI's std) at 1e-10
@@ -35,6 +37,7 @@ _SQRT5 = math.sqrt(5.0)
 
 
 # ------------------------------------------------------------------------------------------- parameters
+@with_x64
 def hyperparameters(theta):
     """(variance, lengthscale, noise) from theta (..., 3)."""
     theta = jnp.asarray(theta, jnp.float64)
@@ -42,6 +45,7 @@ def hyperparameters(theta):
     return jnp.exp(theta[..., 0]), jnp.exp(theta[..., 1]), jnp.exp(log_noise)
 
 
+@with_x64
 def make_theta(variance, lengthscale, noise):
     """theta (..., 3) from positive hyper-parameters; the noise is clipped into NOISE_BOUNDS."""
     noise = jnp.clip(jnp.asarray(noise, jnp.float64), NOISE_BOUNDS[0] * (1 + 1e-9), NOISE_BOUNDS[1] * (1 - 1e-9))
@@ -51,12 +55,14 @@ def make_theta(variance, lengthscale, noise):
                       jnp.log(u) - jnp.log1p(-u)], axis=-1)
 
 
+@with_x64
 def initial_theta(y, mask):
     """GPyOpt's creation values: variance 1, lengthscale 1, noise 0.01 Var(y) over the real rows."""
     _, var = _masked_moments(y, mask)
     return make_theta(1.0, 1.0, NOISE_INIT_FACTOR * var)
 
 
+@with_x64
 def random_theta(key, shape=()):
     """Restart points drawn as GPy's `randomize` does, N(0, 1) in each parameter's optimiser space:
     variance and lengthscale = softplus(N(0, 1)) (GPy's Logexp); z ~ N(0, 1) for the noise, which in this
@@ -75,6 +81,7 @@ def _masked_moments(y, mask):
     return mean, var
 
 
+@with_x64
 def standardize(y, mask):
     """(y_std, mean, std) over the real rows, padding set to 0. Like GPyOpt's 'stats' normalisation a
     zero std only centres."""
@@ -86,6 +93,7 @@ def standardize(y, mask):
 
 
 # ------------------------------------------------------------------------------------------- kernel
+@with_x64
 def sq_distances(x1, x2):
     """Squared Euclidean distances (n1, n2) between rows."""
     x1, x2 = jnp.asarray(x1, jnp.float64), jnp.asarray(x2, jnp.float64)
@@ -93,6 +101,7 @@ def sq_distances(x1, x2):
     return jnp.maximum(d2, 0.0)
 
 
+@with_x64
 def matern52(x1, x2, variance, lengthscale):
     """Isotropic Matérn-5/2: v (1 + sqrt5 r + 5/3 r^2) exp(-sqrt5 r), r = |x1 - x2| / l."""
     d2 = sq_distances(x1, x2)
@@ -122,6 +131,7 @@ class Posterior:
     alpha: jnp.ndarray
 
 
+@with_x64
 def posterior(theta, x, y, mask) -> Posterior:
     """Cholesky factor of K + noise I on the real rows and alpha = (K + noise I)^-1 y."""
     x, mask = jnp.asarray(x, jnp.float64), jnp.asarray(mask, bool)
@@ -132,6 +142,7 @@ def posterior(theta, x, y, mask) -> Posterior:
     return Posterior(theta=jnp.asarray(theta, jnp.float64), x=x, mask=mask, chol=chol, alpha=alpha)
 
 
+@with_x64
 def predict(post: Posterior, xs, include_noise: bool = True):
     """Posterior mean (M,) and variance (M,) at xs (M, D); the variance adds the noise when
     include_noise (GPyOpt's default) and is clipped at 1e-10."""
@@ -143,6 +154,7 @@ def predict(post: Posterior, xs, include_noise: bool = True):
     return mean, jnp.maximum(var, MIN_VARIANCE)
 
 
+@with_x64
 def train_mean_min(post: Posterior):
     """min over the real rows of the posterior mean at the training inputs (GPyOpt's get_fmin)."""
     variance, lengthscale, _ = hyperparameters(post.theta)
@@ -150,6 +162,7 @@ def train_mean_min(post: Posterior):
     return jnp.min(jnp.where(post.mask, mean, jnp.inf))
 
 
+@with_x64
 def log_marginal_likelihood(theta, x, y, mask):
     """log p(y | x, theta) of the real rows: -1/2 y^T alpha - sum log diag L - n/2 log 2 pi."""
     post = posterior(theta, x, y, mask)
@@ -199,6 +212,7 @@ def over_batch(fn, xs, batched: bool):
     return jax.vmap(fn)(xs) if batched else jax.lax.map(fn, xs)
 
 
+@with_x64
 def fit(key, theta_start, x, y, mask, *, restarts: int = 5, max_iters: int = 1000, tol: float = 1e-5,
         batched: bool | None = None):
     """Maximise the log marginal likelihood: L-BFGS from theta_start and from restarts - 1 random points
@@ -223,6 +237,7 @@ def fit(key, theta_start, x, y, mask, *, restarts: int = 5, max_iters: int = 100
 
 
 # ------------------------------------------------------------------------------------------- acquisition
+@with_x64
 def expected_improvement(mean, std, fmin, jitter: float = 0.01):
     """EI for minimisation, as GPyOpt's AcquisitionEI: s (u Phi(u) + phi(u)), u = (fmin - m - jitter) / s,
     with s clipped at 1e-10."""

@@ -7,6 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from misco_jax.sim.numerics import with_x64
+
 PROTOCOLS = ("max_eval", "final")
 
 
@@ -48,6 +50,7 @@ class PPOHyperparams:
                 raise ValueError(f"PPO hyperparameter {field}={getattr(self, field)!r} is out of range")
         return self
 
+    @with_x64
     def as_arrays(self, population: int) -> "PPOHyperparams":
         """Each field as a float64 array of shape (population,): scalars are broadcast, (population,) kept."""
         out = {}

@@ -18,6 +18,7 @@ import os
 import numpy as np
 
 from misco_jax.io import atomic_write_bytes
+from misco_jax.sim.numerics import with_x64
 
 FORMAT = "misco-jax-controller-v1"
 ACTION_LOW, ACTION_HIGH = 0.6, 1.6
@@ -122,6 +123,7 @@ class LoadedController:
                 "action_live": np.arange(action_size) < self.action_size}
 
 
+@with_x64
 def actor_action(actor: dict, obs):
     """The deterministic EvoGym action of a `LoadedController.padded_actor` for a padded observation, in
     jax.numpy (jittable, vmappable). Same arithmetic as the numpy callable, up to XLA's float32 rounding."""
@@ -151,6 +153,7 @@ def load_controller(path) -> LoadedController:
     return LoadedController(arrays, path)
 
 
+@with_x64
 def closed_loop_returns(env, env_params, controllers, reset_keys, max_steps: int | None = None) -> np.ndarray:
     """One deterministic episode per member, driven on the host by the exported numpy controllers.
 

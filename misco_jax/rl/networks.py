@@ -7,11 +7,13 @@ masked to zero, and padded action dimensions are masked out of log-probabilities
 real sub-network is exactly the one a non-padded implementation would train."""
 from __future__ import annotations
 
+import math
+
 import jax
 import jax.numpy as jnp
 
-LOG_2PI = float(jnp.log(2.0 * jnp.pi))
-SQRT2 = float(jnp.sqrt(2.0))
+LOG_2PI = math.log(2.0 * math.pi)
+SQRT2 = math.sqrt(2.0)
 
 
 def orthogonal(key, n_in: int, n_out: int, gain: float, in_mask=None, out_mask=None) -> jnp.ndarray:

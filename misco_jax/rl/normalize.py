@@ -9,6 +9,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 from flax import struct
 
+from misco_jax.sim.numerics import with_x64
+
 
 @struct.dataclass
 class RunningMeanStd:
@@ -17,10 +19,12 @@ class RunningMeanStd:
     count: jnp.ndarray
 
 
+@with_x64
 def init_rms(shape=(), dtype=jnp.float64) -> RunningMeanStd:
     return RunningMeanStd(jnp.zeros(shape, dtype), jnp.ones(shape, dtype), jnp.asarray(1e-4, dtype))
 
 
+@with_x64
 def update_rms(rms: RunningMeanStd, batch) -> RunningMeanStd:
     """Chan et al.'s parallel update with a batch along axis 0 (population variance, ddof 0)."""
     batch = jnp.asarray(batch, rms.mean.dtype)
@@ -34,10 +38,12 @@ def update_rms(rms: RunningMeanStd, batch) -> RunningMeanStd:
     return RunningMeanStd(mean, m2 / total, total)
 
 
+@with_x64
 def normalize(rms: RunningMeanStd, x, clip, eps) -> jnp.ndarray:
     return jnp.clip((x - rms.mean) / jnp.sqrt(rms.var + eps), -clip, clip)
 
 
+@with_x64
 def scale_reward(rms: RunningMeanStd, reward, clip, eps) -> jnp.ndarray:
     """VecNormalize's reward scaling: divide by the running std of the discounted return, no centring."""
     return jnp.clip(reward / jnp.sqrt(rms.var + eps), -clip, clip)

@@ -12,10 +12,11 @@ every env step, GAE over time-limit ends treated as terminal, advantages normali
 rollout with torch's unbiased std, clipped surrogate and clipped value loss, global-norm gradient
 clipping, and a linearly decaying learning rate set before each update.
 
-brax's `compute_gae` is used for the returns; its advantage output is not (it is a one-step TD of the
-lambda-returns, which is not GAE for lambda < 1), so advantages are returns - values as in ikostrikov's
-code. brax's distributions and running statistics are not used: they have no masks for padded
-action dimensions, and their normaliser differs from VecNormalize (see normalize.py)."""
+Returns are GAE's lambda-returns (`lambda_returns`), and advantages are returns - values as in
+ikostrikov's code. brax is not used: importing its training code prints import failures of optional
+MuJoCo back ends, its `compute_gae` advantage output is a one-step TD of the lambda-returns (not GAE
+for lambda < 1), its distributions have no masks for padded action dimensions, and its normaliser
+differs from VecNormalize (see normalize.py)."""
 from __future__ import annotations
 
 import dataclasses
@@ -26,13 +27,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from brax.training.agents.ppo.losses import compute_gae
 from flax import struct
 
 from misco_jax.envs.env import ACTION_HIGH, ACTION_LOW, Env, EnvParams, EnvState
 from misco_jax.rl import networks as nets
 from misco_jax.rl.config import PPOConfig, PPOHyperparams, lr_at
 from misco_jax.rl.normalize import RunningMeanStd, init_rms, normalize, scale_reward, update_rms
+from misco_jax.sim.numerics import with_x64
 
 NO_EVAL, PERIODIC_EVAL, FORCED_EVAL = 0, 1, 2
 METRICS = ("train_return", "train_episodes", "policy_loss", "value_loss", "entropy", "approx_kl",
@@ -79,6 +80,7 @@ def _optimizer(hyper: PPOHyperparams, lr) -> optax.GradientTransformation:
                        optax.scale_by_learning_rate(lr))
 
 
+@with_x64
 def _normalised_obs(rms: RunningMeanStd, obs, mask, hyper: PPOHyperparams) -> jnp.ndarray:
     """The float32 network input: normalise in float64, zero the padded slots, cast once here."""
     return jnp.where(mask, normalize(rms, obs, hyper.obs_clip, hyper.norm_eps), 0.0).astype(jnp.float32)
@@ -90,6 +92,7 @@ def _env_action(mean_or_sample, action_mask, dtype) -> jnp.ndarray:
     return jnp.where(action_mask, a, 1.0)
 
 
+@with_x64
 def init_learner(key, env: Env, env_params: EnvParams, hyper: PPOHyperparams, config: PPOConfig) -> LearnerState:
     """A fresh learner for one body: initialised networks, Adam state, normalisers and reset envs."""
     k_init, k_reset, k_run = jax.random.split(key, 3)
@@ -149,6 +152,22 @@ def _rollout(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyperp
     return ls, traj, ret_sum, ret_count
 
 
+def lambda_returns(rewards, values, done, last_value, gamma, lam) -> jnp.ndarray:
+    """GAE's lambda-returns over a (T, ...) rollout: values + sum_k (gamma lam)^k delta_{t+k}, with no
+    bootstrap across a step where `done` (1.0) ended the episode; `last_value` bootstraps step T."""
+    not_done = 1.0 - done
+    next_values = jnp.concatenate([values[1:], last_value[None]], axis=0)
+    deltas = rewards + gamma * not_done * next_values - values
+
+    def back(acc, x):
+        delta, nd = x
+        acc = delta + gamma * nd * lam * acc
+        return acc, acc
+
+    _, advantages = jax.lax.scan(back, jnp.zeros_like(last_value), (deltas, not_done), reverse=True)
+    return jax.lax.stop_gradient(advantages + values)
+
+
 def _loss(params, batch, act_mask, hyper: PPOHyperparams):
     mean = nets.action_mean(params, batch["obs"])
     logp = nets.log_prob(mean, params["log_std"], batch["action"], act_mask)
@@ -169,6 +188,7 @@ def _loss(params, batch, act_mask, hyper: PPOHyperparams):
     return loss, stats
 
 
+@with_x64
 def update_learner(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyperparams, config: PPOConfig):
     """One PPO update: a rollout of num_envs x num_steps, GAE, then epochs of minibatch Adam steps."""
     act_mask = env.action_mask(env_params)
@@ -178,8 +198,7 @@ def update_learner(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPO
     last_value = nets.value(ls.params, ls.obs)
     gamma, lam = hp32.gamma, hp32.gae_lambda
     done = traj["done"].astype(jnp.float32)
-    returns, _ = compute_gae(truncation=jnp.zeros_like(done), termination=done, rewards=traj["reward"],
-                             values=traj["value"], bootstrap_value=last_value, lambda_=lam, discount=gamma)
+    returns = lambda_returns(traj["reward"], traj["value"], done, last_value, gamma, lam)
     advantage = returns - traj["value"]
     advantage = (advantage - jnp.mean(advantage)) / (jnp.std(advantage, ddof=1) + 1e-5)
     flat = jax.tree.map(lambda x: x.reshape((config.batch_size,) + x.shape[2:]),
@@ -209,6 +228,7 @@ def update_learner(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPO
     return ls, {k: metrics[k].astype(jnp.float32) for k in METRICS}
 
 
+@with_x64
 def evaluate(controller: Controller, env: Env, env_params: EnvParams, key, hyper: PPOHyperparams,
              skip=False) -> jnp.ndarray:
     """Return of one deterministic episode (the Gaussian mean, frozen observation statistics, raw reward).
@@ -243,6 +263,7 @@ def _evaluate_and_track(ls: LearnerState, env: Env, env_params: EnvParams, hyper
     return ls, jnp.where(valid, score, jnp.nan)
 
 
+@with_x64
 def run_block(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyperparams, eval_key, n_active,
               eval_mode, config: PPOConfig):
     """config.block_length scan steps, of which the first n_active update; then an evaluation if asked.
@@ -262,6 +283,7 @@ def run_block(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyper
     return ls, metrics, score
 
 
+@with_x64
 def finish(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyperparams, eval_key, config: PPOConfig):
     """(saved controller, fitness, final_return) under config.protocol.
 
@@ -274,6 +296,66 @@ def finish(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyperpar
     keys = jax.random.split(jax.random.fold_in(eval_key, 1), config.final_episodes)
     fitness = jnp.mean(jax.vmap(lambda k: evaluate(saved, env, env_params, k, hyper))(keys))
     return saved, fitness, evaluate(saved, env, env_params, eval_key, hyper)
+
+
+def make_train(env: Env, config: PPOConfig, *, progress=None):
+    """`train(key, env_params, hyper)`: a whole population's PPO training as one pure function.
+
+    Every update, evaluation point and the fitness protocol run inside it (a `lax.scan` over
+    config.blocks(), each block the same `run_block` the host loop of `PopulationTrainer` compiles), so
+    a caller can `jax.jit` it, `jax.vmap` it over seeds or hyperparameters, or map it over devices.
+    Bodies, keys and hyperparameters are data: none of them recompiles.
+
+    key: one PRNG key (split per member) or (B, 2) per-member keys. env_params: a population from
+    env.make_batch_params. hyper: PPOHyperparams with scalar or (B,) fields (default: config.hyper);
+    validate concrete values with `hyper.validate()` first (traced values cannot be checked).
+    progress: optional callable(block, updates_in_block), called through `jax.debug.callback` after
+    each block (also under jit; under vmap, once per vmapped instance).
+
+    Returns a dict of arrays with a leading member axis B: controllers (a Controller pytree), fitness
+    (B,), and the curves of train() (each (B, num_updates)), eval_return (B, n_evals), final_return,
+    episodes, contact_overflow, and learner (the final LearnerState); eval_updates (n_evals,) is the
+    same for every member. The result equals `train()`'s (the host loop over the same blocks) bit for
+    bit; vmapped over seeds, float32 rounding differs with the batch size (see DEVELOPERS.md)."""
+    blocks = config.blocks()
+    static = dataclasses.replace(config, hyper=PPOHyperparams())
+    n_active = np.array([n for _, n, _ in blocks], np.int32)
+    modes = np.array([FORCED_EVAL if i == len(blocks) - 1 else (PERIODIC_EVAL if at_eval else NO_EVAL)
+                      for i, (_, _, at_eval) in enumerate(blocks)], np.int32)
+    # (block, slot) of each real update in the padded (blocks, block_length) curves; evaluated blocks
+    keep = np.concatenate([i * static.block_length + np.arange(n) for i, (_, n, _) in enumerate(blocks)])
+    evaluated = np.flatnonzero(modes != NO_EVAL)
+    eval_updates = np.array([blocks[i][0] + blocks[i][1] - 1 for i in evaluated], np.int32)
+    axes = Env.batch_axes()
+
+    @with_x64
+    def train_fn(key, env_params: EnvParams, hyper: PPOHyperparams | None = None):
+        population = int(env_params.body.point_mask.shape[0])
+        keys = _member_keys(key, population)
+        hyper = config.hyper if hyper is None else hyper
+        hyper = jax.tree.map(lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (population,)), hyper)
+        eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)  # fixed per member: EvoGym's eval seed
+        ls = jax.vmap(lambda k, p, h: init_learner(k, env, p, h, static), in_axes=(0, axes, 0))(
+            keys, env_params, hyper)
+
+        def one_block(ls, xs):
+            i, n, mode = xs
+            ls, metrics, score = jax.vmap(lambda s, p, h, k: run_block(s, env, p, h, k, n, mode, static),
+                                          in_axes=(0, axes, 0, 0))(ls, env_params, hyper, eval_keys)
+            if progress is not None:
+                jax.debug.callback(progress, i, n)
+            return ls, (metrics, score)
+
+        ls, (curves, scores) = jax.lax.scan(one_block, ls, (jnp.arange(len(blocks)), n_active, modes))
+        controllers, fitness, final_return = jax.vmap(lambda s, p, h, k: finish(s, env, p, h, k, static),
+                                                      in_axes=(0, axes, 0, 0))(ls, env_params, hyper, eval_keys)
+        # curves: {name: (blocks, B, block_length)} -> (B, num_updates) of the real updates
+        metrics = {k: jnp.moveaxis(v, 0, 1).reshape(population, -1)[:, keep] for k, v in curves.items()}
+        return dict(controllers=controllers, fitness=fitness, final_return=final_return,
+                    eval_return=jnp.moveaxis(scores[evaluated], 0, 1), eval_updates=jnp.asarray(eval_updates),
+                    episodes=ls.episodes_done, contact_overflow=ls.contact_overflow, learner=ls, **metrics)
+
+    return train_fn
 
 
 class PopulationTrainer:
@@ -311,6 +393,7 @@ class PopulationTrainer:
     def _signature(keys, env_params, hyper):
         return jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x)), (keys, env_params, hyper))
 
+    @with_x64
     def compile(self, keys, env_params, hyper) -> float:
         """Compile the three programs ahead of time for these shapes (run() then uses them); returns seconds."""
         t0 = time.perf_counter()
@@ -328,6 +411,7 @@ class PopulationTrainer:
             return compiled[1:]
         return self.init, self.block, self.finish
 
+    @with_x64
     def run(self, keys, env_params: EnvParams, hyper: PPOHyperparams, progress=None) -> TrainResult:
         config = self.config
         init, block, finish = self._programs(keys, env_params, hyper)
@@ -422,6 +506,7 @@ def _member_keys(key, population: int):
     raise ValueError(f"key must be one PRNG key or one per body, shape ({population}, 2); got shape {key.shape}")
 
 
+@with_x64
 def train(key, env: Env, bodies, config: PPOConfig = PPOConfig(), *, hyper: PPOHyperparams | None = None,
           progress=None, mesh=None):
     """Train one PPO controller per body, all at once. Returns (controllers, fitness, metrics).
@@ -442,6 +527,7 @@ def train(key, env: Env, bodies, config: PPOConfig = PPOConfig(), *, hyper: PPOH
     return result.controllers, result.fitness, result.metrics
 
 
+@with_x64
 def prepare(key, env: Env, bodies, config: PPOConfig = PPOConfig(), hyper: PPOHyperparams | None = None, *,
             mesh=None):
     """Validate train()'s inputs: (trainer, (keys, env_params, hyper)) ready for trainer.run / .compile."""

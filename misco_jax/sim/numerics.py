@@ -18,12 +18,34 @@ LLVM has nothing to contract:
 
 Products whose result only feeds a comparison, a square root, a division or nothing additive need
 no guard either. tests/test_numerics.py checks that each guarded expression matches numpy's
-(unfused) arithmetic bit for bit on the machine that runs the suite."""
+(unfused) arithmetic bit for bit on the machine that runs the suite.
+
+Float64 is explicit too: importing misco_jax leaves `jax_enable_x64` alone, and the code that needs
+64-bit types (the float64 simulator, the normalisers, the pool, the GP) runs inside `x64_scope()`
+through `with_x64`. JAX keys its trace and compile caches on the scope, and float64 arrays made in it
+stay float64 when a caller with x64 off passes them back in, even through the caller's own jit."""
 from __future__ import annotations
+
+import contextlib
+import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+
+def x64_scope(enabled: bool = True):
+    """A context in which JAX's 64-bit types are on (a no-op context when not `enabled`)."""
+    return jax.enable_x64(True) if enabled else contextlib.nullcontext()
+
+
+def with_x64(fn):
+    """`fn`, traced and run with JAX's 64-bit types on, whatever the caller's configuration."""
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        with jax.enable_x64(True):
+            return fn(*args, **kwargs)
+    return wrapped
 
 
 def mul(a, b):

@@ -195,7 +195,14 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, fd_vel, *
     seg_len = jnp.sqrt(dot2(d2, d2))
     dist = jnp.where(seg_len < 1e-6, 1000.0,
                      jnp.abs(cross(d2, P[:, None, :] - ra)) / jnp.where(seg_len < 1e-6, 1.0, seg_len))
-    best = jnp.argmin(jnp.where(viable, dist, jnp.inf), axis=1)  # first minimum wins ties
+    # argmin over the 4 edges, first minimum winning ties, as an elementwise select chain: it fuses,
+    # and unlike argmin's variadic reduction its lowering does not take a dtype from the process's x64
+    # setting (argmin of float64 fails to lower in a jit called with x64 off)
+    masked = jnp.where(viable, dist, jnp.inf)
+    best, low = jnp.zeros(masked.shape[:1], jnp.int32), masked[:, 0]
+    for k in range(1, 4):
+        better = masked[:, k] < low
+        best, low = jnp.where(better, k, best), jnp.where(better, masked[:, k], low)
     active = hvalid & jnp.any(viable, axis=1)
     depth = _pick(dist, best)
     ea = _pick(ra, best)
