@@ -8,7 +8,8 @@ time and not counted in `seconds`. From the measured seconds per update, the pap
 updates per body) and a MISCO generation (3 tasks x 25 bodies x 1,001 updates) are extrapolated and
 labelled so. --baseline sb3 also trains bodies of the same population with the real EvoGym and
 stable-baselines3 (development only) in this process, and reports the ratio. With --json the last
-line on stdout is one JSON object for the last population: env_steps_per_s, seconds, compile_s.
+line on stdout is one JSON object for the last population: env_steps_per_s, seconds, compile_s, and
+(in this process) cpu_percent, the process's CPU time over the timed wall time ((user + system) / wall).
 Results merge into benchmarks/results/ppo_population.json (keyed by machine, task, population, updates,
 workers).
 
@@ -53,12 +54,15 @@ def time_misco(task: str, bodies: list, updates: int) -> dict:
     config = PPOConfig(num_updates=updates)
     trainer, args = prepare(jax.random.PRNGKey(0), env, bodies, config)
     compile_s = trainer.compile(*args)
-    t0 = time.perf_counter()
+    cpu0, t0 = os.times(), time.perf_counter()
     result = trainer.run(*args)
     jax.block_until_ready(result.fitness)
-    seconds = time.perf_counter() - t0
+    seconds, cpu1 = time.perf_counter() - t0, os.times()
     steps = config.env_steps * len(bodies)
+    # this process's CPU time (every thread) over the timed wall time: 200 % keeps both cores of a 2-core CPU busy
+    cpu_percent = 100.0 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / seconds
     return {"seconds": seconds, "compile_s": compile_s, "env_steps": steps, "env_steps_per_s": steps / seconds,
+            "cpu_percent": cpu_percent, "devices": len(jax.devices()),
             "fitness_median": float(np.median(result.fitness)),
             "contact_overflow": int(np.sum(result.metrics["contact_overflow"]))}
 

@@ -13,6 +13,15 @@ misco_jax.configure(compilation_cache=_CACHE, min_compile_secs=0.5)
 DATA = os.path.join(os.path.dirname(__file__), "data")
 
 
+@pytest.fixture(autouse=True)
+def _jax_defaults():
+    """Tests that call a command line's main() in-process get its process options (x64 on, as
+    misco_jax.configure sets it for command lines); the next test starts from JAX's default again."""
+    yield
+    import jax
+    jax.config.update("jax_enable_x64", False)
+
+
 @pytest.fixture(scope="session")
 def cli_env():
     """Environment for tests that start `python -m experiments...`: the same persistent cache as this
