@@ -28,8 +28,6 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import misco_jax  # noqa: E402
-
-misco_jax.configure(x64=True)  # before any JAX computation: float64 host code, XLA-CPU flags
 from benchmarks.common import machine_name, write_result  # noqa: E402
 from misco_jax.sim import physics  # noqa: E402
 from misco_jax.sim.body import sample_robot  # noqa: E402
@@ -115,6 +113,7 @@ def hunt(task: str, bodies, actions) -> dict:
 
 
 def main(argv=None) -> dict:
+    misco_jax.configure(x64=True)  # the command line's options (here, not at import: tests import this module)
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--bodies", type=int, default=108, help="bodies in all; a third on Jumper-v0")
     ap.add_argument("--tasks", nargs="*", default=list(misco_jax.TASKS))

@@ -6,20 +6,30 @@ import pytest
 import misco_jax
 
 _CACHE = os.environ.get("MISCO_JAX_TEST_CACHE", os.path.join(os.path.dirname(os.path.dirname(__file__)), ".jax_cache"))
-# The cache and the XLA-CPU flags; x64 stays off, JAX's default, as a user has it: the library enables
-# float64 where it needs it, and tests that compare internals at float64 enable it themselves.
-misco_jax.configure(compilation_cache=_CACHE, min_compile_secs=0.5)
+# The cache, the XLA-CPU flags and x64 on, as the command lines configure their processes: many tests
+# drive internals (the algorithms' compiled programs, the physics) with numpy float64 inputs. The
+# library under JAX's defaults (x64 off) is tested in fresh processes (test_import_purity.py) and by
+# the tests that take the `x64_off` fixture.
+misco_jax.configure(compilation_cache=_CACHE, min_compile_secs=0.5, x64=True)
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
 
 
 @pytest.fixture(autouse=True)
-def _jax_defaults():
-    """Tests that call a command line's main() in-process get its process options (x64 on, as
-    misco_jax.configure sets it for command lines); the next test starts from JAX's default again."""
+def _suite_x64():
+    """Every test starts with the suite's setting (x64 on), whatever the test before it set."""
+    import jax
+    jax.config.update("jax_enable_x64", True)
     yield
+
+
+@pytest.fixture
+def x64_off():
+    """JAX's default configuration, as a user has it: x64 off for this test."""
     import jax
     jax.config.update("jax_enable_x64", False)
+    yield
+    jax.config.update("jax_enable_x64", True)
 
 
 @pytest.fixture(scope="session")

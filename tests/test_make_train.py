@@ -49,9 +49,9 @@ def test_pure_train_equals_the_host_loop_and_reports_progress(walker):
     assert calls == [(0, 1), (1, 2), (2, 2)]  # after each block, as config.blocks() schedules them
 
 
-def test_vmap_over_seeds_equals_separate_calls_with_x64_off(walker):
+def test_vmap_over_seeds_equals_separate_calls_with_x64_off(walker, x64_off):
     """jit(vmap(train)) over 2 seeds against two separate jitted calls, MISCO's settings, 5 updates, in
-    this process's JAX defaults (x64 off): the simulator's state and the normalisers stay float64."""
+    JAX's default configuration (x64 off): the simulator's state and the normalisers stay float64."""
     assert not jax.config.jax_enable_x64
     params = walker.make_batch_params(BODIES)
     seeds = jnp.stack([jax.random.PRNGKey(1), jax.random.PRNGKey(2)])

@@ -136,10 +136,10 @@ def test_catcher_layout_from_key_zero_by_default():
         misco_jax.replay("Catcher-v0", body, np.ones((2, 6)), package_offset=(9, 0))
 
 
-def test_replay_works_without_x64_enabled():
+def test_replay_works_without_x64_enabled(x64_off):
     import jax
     ref = np.load(CASES[0])
-    assert not jax.config.jax_enable_x64  # the suite runs in JAX's default configuration
+    assert not jax.config.jax_enable_x64
     out = _replay(ref)
     assert out["robot_pos"].dtype == np.float64
     assert np.abs(out["robot_pos"][:51] - ref["robot_pos"][:51]).max() < 1e-6

@@ -14,7 +14,7 @@ BODY = np.array([[3, 3, 3], [3, 0, 3], [3, 3, 3]])  # a ring: 8 surface cells
 @pytest.fixture(autouse=True)
 def _x64():
     """These tests call the simulator's internals, which run in the float64 scope that the env's
-    public methods enter for them (misco_jax.sim.numerics.with_x64); the suite itself keeps x64 off."""
+    public methods enter for them (misco_jax.sim.numerics.with_x64), whatever the global setting."""
     with jax.enable_x64(True):
         yield
 
