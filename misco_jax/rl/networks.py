@@ -12,22 +12,47 @@ import math
 import jax
 import jax.numpy as jnp
 
+from misco_jax.sim.numerics import with_x64
+
 LOG_2PI = math.log(2.0 * math.pi)
 SQRT2 = math.sqrt(2.0)
 
 
+def _orthonormal_columns(a: jnp.ndarray) -> jnp.ndarray:
+    """The Q of a = QR with R's diagonal positive (what torch's orthogonal_ keeps), by Gram-Schmidt with
+    re-orthogonalisation, left to right. A column in the span of the earlier ones (a zero, masked
+    column, or one past the rank) becomes zero. Plain matrix products only: XLA-CPU's LAPACK QR and SVD
+    calls deadlock when several host devices run them at once (see DEVELOPERS.md)."""
+    m = a.shape[1]
+    scale = jnp.linalg.norm(a, axis=0)
+
+    def column(j, q):
+        earlier = q * (jnp.arange(m) < j)
+        v = q[:, j]
+        v = v - earlier @ (earlier.T @ v)
+        v = v - earlier @ (earlier.T @ v)  # twice is enough for full orthogonality
+        norm = jnp.linalg.norm(v)
+        independent = norm > 1e-9 * scale[j]
+        return q.at[:, j].set(jnp.where(independent, v / jnp.where(independent, norm, 1.0), 0.0))
+
+    return jax.lax.fori_loop(0, m, column, a)
+
+
+@with_x64
 def orthogonal(key, n_in: int, n_out: int, gain: float, in_mask=None, out_mask=None) -> jnp.ndarray:
     """A (n_in, n_out) kernel drawn like torch's orthogonal_ on its unmasked sub-block, zero elsewhere.
 
-    The polar factor U V^T of a Gaussian matrix is Haar-distributed, as torch's sign-corrected QR is;
-    unlike QR it stays correct when masked rows or columns make the matrix rank deficient (the
-    arbitrary singular vectors of zero singular values live only in the masked rows or columns)."""
+    torch draws a Gaussian matrix and keeps the Q of its QR decomposition with R's diagonal made
+    positive (Haar-distributed), orthonormal along the longer side: columns of this kernel when the
+    real inputs are at least as many as the real outputs, rows otherwise. Masks are data, so which side
+    is decided in the program. Computed in float64, returned in float32."""
     rows = jnp.ones(n_in, bool) if in_mask is None else in_mask
     cols = jnp.ones(n_out, bool) if out_mask is None else out_mask
-    keep = (rows[:, None] & cols[None, :]).astype(jnp.float32)
-    g = jax.random.normal(key, (n_in, n_out), jnp.float32) * keep
-    u, _, vt = jnp.linalg.svd(g, full_matrices=False)
-    return gain * (u @ vt) * keep
+    keep = rows[:, None] & cols[None, :]
+    g = jnp.where(keep, jax.random.normal(key, (n_in, n_out), jnp.float32), 0.0).astype(jnp.float64)
+    tall = jnp.sum(rows) >= jnp.sum(cols)
+    q = jnp.where(tall, _orthonormal_columns(g), _orthonormal_columns(g.T).T)
+    return jnp.where(keep, gain * q, 0.0).astype(jnp.float32)
 
 
 def init_policy(key, obs_mask, action_mask, hidden_sizes=(64, 64)) -> dict:
