@@ -11,14 +11,11 @@ stable-baselines3 (development only) in this process, and reports the ratio. Wit
 line on stdout is one JSON object for the last population: env_steps_per_s, seconds, compile_s, and
 (in this process) cpu_percent, the process's CPU time over the timed wall time ((user + system) / wall).
 Results merge into benchmarks/results/ppo_population.json (keyed by machine, task, population, updates,
-workers).
+devices).
 
---workers N trains the population in N worker processes side by side (misco_jax.algorithms.workers), cut
-into even jobs with no padding, as suits a fixed population (25 bodies on 2 workers: 13 + 12;
-`python -m experiments.run` pads its jobs to multiples of 8 so that later generations reuse programs). The
-workers first train the same jobs for 11 updates (the same compiled programs) to compile them into a
-temporary persistent cache; the timed run then still re-traces and loads them from that cache, so
-its seconds include a few seconds of that per worker.
+By default the population is split over every device (on a CPU, one XLA host device per core, in this
+one process: misco_jax.sharding, `shard_map` over a 'bodies' axis); --devices N uses the first N. A
+population that does not split evenly is padded with a copy of its first body, trained but not counted.
 """
 from __future__ import annotations
 
@@ -31,8 +28,10 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import misco_jax  # noqa: E402
+from misco_jax.runtime import available_cores  # noqa: E402
 
-misco_jax.configure(x64=True)  # before any JAX computation: float64 host code, XLA-CPU flags
+# before any JAX computation: one host device per core, float64 host code, XLA-CPU flags
+misco_jax.configure(host_devices=available_cores(), x64=True)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -49,10 +48,12 @@ def population(n: int, seed: int = 0) -> list:
     return [sample_robot(rng) for _ in range(n)]
 
 
-def time_misco(task: str, bodies: list, updates: int) -> dict:
+def time_misco(task: str, bodies: list, updates: int, devices: int) -> dict:
+    from misco_jax.sharding import body_mesh
     env = misco_jax.make(task)
     config = PPOConfig(num_updates=updates)
-    trainer, args = prepare(jax.random.PRNGKey(0), env, bodies, config)
+    mesh = body_mesh(jax.devices()[:devices]) if devices > 1 else None
+    trainer, args = prepare(jax.random.PRNGKey(0), env, bodies, config, mesh=mesh)
     compile_s = trainer.compile(*args)
     cpu0, t0 = os.times(), time.perf_counter()
     result = trainer.run(*args)
@@ -62,32 +63,9 @@ def time_misco(task: str, bodies: list, updates: int) -> dict:
     # this process's CPU time (every thread) over the timed wall time: 200 % keeps both cores of a 2-core CPU busy
     cpu_percent = 100.0 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / seconds
     return {"seconds": seconds, "compile_s": compile_s, "env_steps": steps, "env_steps_per_s": steps / seconds,
-            "cpu_percent": cpu_percent, "devices": len(jax.devices()),
+            "cpu_percent": cpu_percent, "devices": devices,
             "fitness_median": float(np.median(result.fitness)),
             "contact_overflow": int(np.sum(result.metrics["contact_overflow"]))}
-
-
-def time_misco_workers(task: str, bodies: list, updates: int, workers: int) -> dict:
-    import tempfile
-    from misco_jax.algorithms.base import evaluate_in_pool
-    from misco_jax.algorithms.workers import WorkerPool
-    jax.config.update("jax_compilation_cache_dir", tempfile.mkdtemp(prefix="ppo-population-cache-"))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    task_bodies = {task: np.stack(bodies)}
-    with WorkerPool(workers) as pool:
-        t0 = time.perf_counter()
-        # a fixed population: even jobs, no padding (pad_multiple=1); 11 updates compile the same programs
-        evaluate_in_pool(pool, task_bodies, PPOConfig(num_updates=11), 0, pad_multiple=1)
-        compile_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        config = PPOConfig(num_updates=updates)
-        evaluated = evaluate_in_pool(pool, task_bodies, config, 0, pad_multiple=1)
-        seconds = time.perf_counter() - t0
-    ev, _ = evaluated[task]
-    steps = config.env_steps * len(bodies)
-    return {"seconds": seconds, "compile_s": compile_s, "compile_note": "warm-up of 11 updates, compile included",
-            "env_steps": steps, "env_steps_per_s": steps / seconds, "workers": workers,
-            "fitness_median": float(np.median(ev.fitness)), "contact_overflow": int(np.sum(ev.contact_overflow))}
 
 
 def main(argv=None) -> dict:
@@ -98,21 +76,22 @@ def main(argv=None) -> dict:
     p.add_argument("--baseline", choices=["none", "sb3"], default="none")
     p.add_argument("--baseline-bodies", type=int, default=2, help="bodies of the population timed with SB3")
     p.add_argument("--baseline-updates", type=int, default=10)
-    p.add_argument("--workers", type=int, default=1, help="worker processes (1: this process, as before)")
+    p.add_argument("--devices", type=int, default=None, help="split the population over the first N devices "
+                   "(default: every device; on a CPU one host device per core)")
     p.add_argument("--json", action="store_true")
     p.add_argument("--no-record", action="store_true")
     args = p.parse_args(argv)
-    if any(n <= 0 for n in args.population) or args.updates <= 0 or args.workers <= 0:
-        p.error("--population, --updates and --workers must be positive")
+    devices = len(jax.devices()) if args.devices is None else args.devices
+    if any(n <= 0 for n in args.population) or args.updates <= 0 or not 1 <= devices <= len(jax.devices()):
+        p.error(f"--population and --updates must be positive, --devices between 1 and {len(jax.devices())}")
     machine = machine_name()
     row = {}
     for n in args.population:
         bodies = population(n)
-        m = (time_misco(args.task, bodies, args.updates) if args.workers == 1
-             else time_misco_workers(args.task, bodies, args.updates, args.workers))
+        m = time_misco(args.task, bodies, args.updates, devices)
         per_update = m["seconds"] / args.updates
         row = {"machine": machine, "device": jax.devices()[0].platform, "task": args.task, "population": n,
-               "updates": args.updates, "workers": args.workers, **m,
+               "updates": args.updates, **m,
                "extrapolated_paper_budget_s": per_update * PAPER_UPDATES,
                "extrapolated_generation_3x25_s": (per_update * PAPER_UPDATES * 3 * 25 / n),
                "extrapolation_note": "linear in updates from the measured run; the generation figure scales "
@@ -128,7 +107,7 @@ def main(argv=None) -> dict:
               + (f"; EvoGym+SB3 {row['sb3_env_steps_per_s']:.0f}/s, ratio {row['ratio_to_sb3']:.2f}"
                  if "sb3_env_steps_per_s" in row else ""), file=sys.stderr)
         if not args.no_record:
-            write_result("ppo_population", row, ("machine", "task", "population", "updates", "workers"))
+            write_result("ppo_population", row, ("machine", "task", "population", "updates", "devices"))
     if args.json:
         print(json.dumps({k: row[k] for k in ("env_steps_per_s", "seconds", "compile_s")} | row))
     return row

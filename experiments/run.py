@@ -24,11 +24,12 @@ from misco_jax.rl.controller import LoadedController, actor_action, load_control
 
 PRESETS = {
     "paper": dict(pop_size=25, generations=40, ppo=PPOConfig()),
-    "smoke": dict(pop_size=8, generations=2, ppo=PPOConfig(num_updates=20)),
+    "smoke": dict(pop_size=6, generations=4, ppo=PPOConfig(num_updates=10)),
     "tiny": dict(pop_size=3, generations=2, vae_updates_low=2, vae_updates_high=4, max_draws=30,
                  ppo=PPOConfig(num_envs=2, num_steps=16, num_minibatches=2, update_epochs=1, num_updates=2,
                                eval_interval=1000)),
 }
+PRESET_TASKS = {"paper": "g1", "smoke": "Walker-v0", "tiny": "g1"}  # --tasks when not given
 FORMAT = 1  # run-directory layout version, checked on --resume
 
 
@@ -47,10 +48,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__)
     p.add_argument("--algo", default="misco-a", choices=registry.ALGORITHMS, metavar="ALGO",
                    help="one of: " + ", ".join(registry.ALGORITHMS))
-    p.add_argument("--tasks", default="g1", help=f"a group ({', '.join(GROUPS)}) or comma-separated task names")
+    p.add_argument("--tasks", default=None, help=f"a group ({', '.join(GROUPS)}) or comma-separated task names "
+                   "(default: the preset's: " + ", ".join(f"{k} {v}" for k, v in PRESET_TASKS.items()) + ")")
     p.add_argument("--preset", default="smoke", choices=sorted(PRESETS),
-                   help="paper: the full budget; smoke (default): g1, 8 bodies/task, 2 generations, 20 PPO "
-                        "updates; tiny: seconds, for tests")
+                   help="paper: the full budget (group g1 by default); smoke (default): Walker-v0, 6 bodies, 3 "
+                        "generations, 10 PPO updates per body, about 5 minutes on a 2-core CPU; tiny: seconds, for tests")
     p.add_argument("--generations", type=int, default=None, help="override the preset's generations")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--selection", choices=["code", "paper"], default="code",
@@ -59,7 +61,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--attention-mask", choices=["code", "local"], default="code")
     p.add_argument("--out", default=None, help="run directory (default runs/<algo>-<tasks>-seed<seed>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    add_workers_flag(p)
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -71,20 +72,11 @@ def _positive_int(text: str) -> int:
     return value
 
 
-def add_workers_flag(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--workers", type=_positive_int, default=None,
-                   help="PPO worker processes training tasks side by side (default: one per CPU core on a CPU, "
-                        "none on an accelerator; 1 trains in this process). Results do not depend on it.")
-
-
-def worker_pool(workers):
-    """A context holding a WorkerPool of `workers` processes (None: the default), or None for in-process."""
-    import contextlib
-    from misco_jax.algorithms.workers import WorkerPool, default_workers
-    workers = default_workers() if workers is None else workers
-    if workers <= 1:
-        return contextlib.nullcontext(None)
-    return WorkerPool(workers)
+def body_mesh_or_none(devices=None):
+    """A 'bodies' mesh over `devices` (default: every device) when there are several, else None."""
+    from misco_jax.sharding import body_mesh
+    devices = jax.devices() if devices is None else list(devices)
+    return body_mesh(devices) if len(devices) > 1 else None
 
 
 def preset_fields(algo: str, preset: str, generations=None) -> dict:
@@ -121,9 +113,12 @@ def default_out(algo: str, tasks: str, config, seed: int) -> str:
 
 def configure_process() -> None:
     """The command lines' JAX options (misco_jax.configure): the persistent compilation cache
-    (MISCO_JAX_CACHE), float64 for their own host code, and XLA-CPU's YNNPACK fusions off."""
+    (MISCO_JAX_CACHE), one XLA host device per CPU core (PPO populations are split over them, so one
+    process uses every core; XLA_FLAGS set by the user wins), float64 for their own host code, and
+    XLA-CPU's YNNPACK fusions off."""
+    from misco_jax.runtime import available_cores
     cache = os.environ.get("MISCO_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "misco_jax", "jax"))
-    misco_jax.configure(compilation_cache=cache, min_compile_secs=1.0, x64=True)
+    misco_jax.configure(compilation_cache=cache, min_compile_secs=1.0, host_devices=available_cores(), x64=True)
 
 
 # ------------------------------------------------------------------------------------------- run directory
@@ -350,13 +345,11 @@ class Run:
 
 
 # ------------------------------------------------------------------------------------------- main
-# Worker processes advance the PPO bar by fractions of an update: show it with one decimal.
-_TRAIN_BAR = "{l_bar}{bar}| {n:.1f}/{total_fmt} [{elapsed}<{remaining}]"
-
-
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.tasks is None:
+        args.tasks = PRESET_TASKS[args.preset]
     try:
         config = make_config(args)
     except ValueError as e:
@@ -376,17 +369,15 @@ def main(argv=None) -> int:
     total = config.budget * len(config.tasks)
     bar = tqdm(total=total, initial=run.evaluations(), desc=f"{args.algo} evaluations", unit="eval", file=sys.stderr,
                disable=args.no_progress)
-    with worker_pool(args.workers) as pool:
-        while not run.done:
-            train_bar = tqdm(total=config.ppo.num_updates * len(config.tasks),
-                             desc=f"gen {int(run.state.generation)} PPO", unit="update", file=sys.stderr,
-                             leave=False, disable=args.no_progress, bar_format=_TRAIN_BAR)
-            [(state, report)] = run_generation([(run.algo, run.state)], pool=pool,
-                                               progress=lambda n, _: train_bar.update(n))
-            train_bar.close()
-            message = run.record_generation(state, report)
-            bar.update(run.evaluations() - bar.n)
-            bar.write(message, file=sys.stderr)
+    mesh = body_mesh_or_none()
+    while not run.done:
+        train_bar = tqdm(total=config.ppo.num_updates * len(config.tasks), desc=f"gen {int(run.state.generation)} PPO",
+                         unit="update", file=sys.stderr, leave=False, disable=args.no_progress)
+        [(state, report)] = run_generation([(run.algo, run.state)], mesh=mesh, progress=lambda n, _: train_bar.update(n))
+        train_bar.close()
+        message = run.record_generation(state, report)
+        bar.update(run.evaluations() - bar.n)
+        bar.write(message, file=sys.stderr)
     bar.close()
     summary = run.finish()
     print_summary(summary, time.perf_counter() - t_start)

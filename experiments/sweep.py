@@ -4,8 +4,8 @@ Every run gets the same run directory as `python -m experiments.run` would write
 both), under `--out`. The runs advance in lockstep, one generation at a time: the bodies every active run
 proposes for a task are concatenated into one population-PPO batch (runs that differ only in seed or
 algorithm share shapes, so their seeds are vmapped together), and that batch is split into one slice per
-device of a `jax.sharding.Mesh` (axis 'bodies'), each device training its slice; the result is bit-identical
-to a single-device run (tested with 4 host devices). Across hosts, start one process per host with --coordinator,
+device of a 'bodies' mesh (`shard_map`), each device training its slice; a body's result equals a
+single-device run's up to float32 rounding of the network maths (tested with 4 host devices). Across hosts, start one process per host with --coordinator,
 --num-processes and --process-id (`jax.distributed.initialize`): the mesh then spans every host's devices,
 each process proposes the same bodies (every run is deterministic), trains its shard, and process 0
 writes the files. A killed sweep continues with --resume; runs that had finished are left as they are."""
@@ -20,8 +20,8 @@ import time
 import misco_jax  # noqa: F401
 import jax
 
-from experiments.run import (PRESETS, Run, RunError, add_workers_flag, build_config, print_summary,
-                             configure_process, worker_pool)
+from experiments.run import (PRESETS, Run, RunError, body_mesh_or_none, build_config, configure_process,
+                             print_summary)
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.misco import GROUPS
@@ -42,7 +42,6 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0, for a multi-host sweep")
     p.add_argument("--num-processes", type=int, default=None)
     p.add_argument("--process-id", type=int, default=None)
-    add_workers_flag(p)
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -85,22 +84,17 @@ def main(argv=None) -> int:
     devices = jax.devices() if args.devices is None else jax.local_devices()[:args.devices]
     if args.devices is not None and len(devices) < args.devices:
         parser.error(f"--devices {args.devices}: only {len(devices)} local devices")
-    from misco_jax.sharding import body_mesh
-    mesh = body_mesh(devices) if len(devices) > 1 else None
-    if mesh is not None and args.workers not in (None, 1):
-        parser.error("--workers trains on one device per process; it cannot be combined with a multi-device mesh "
-                     "(use --devices 1)")
+    mesh = body_mesh_or_none(devices)
     log = (lambda m: print(m, file=sys.stderr)) if primary else (lambda m: None)
     log(f"sweep: {len(runs)} runs on {len(devices)} device(s) ({devices[0].platform})")
     t0 = time.perf_counter()
-    with worker_pool(1 if mesh is not None else args.workers) as pool:
-        while True:
-            active = [r for r in runs if not r.done]
-            if not active:
-                break
-            results = run_generation([(r.algo, r.state) for r in active], mesh=mesh, pool=pool)
-            for run, (state, report) in zip(active, results):
-                log(run.record_generation(state, report))
+    while True:
+        active = [r for r in runs if not r.done]
+        if not active:
+            break
+        results = run_generation([(r.algo, r.state) for r in active], mesh=mesh)
+        for run, (state, report) in zip(active, results):
+            log(run.record_generation(state, report))
     for run in runs:
         if primary and not os.path.exists(run.dir.file("plots", "kde.png")):
             print_summary(run.finish(), time.perf_counter() - t0)

@@ -23,6 +23,14 @@ def _jaxlib_at_least(major: int, minor: int) -> bool:
         return False
 
 
+def available_cores() -> int:
+    """CPU cores this process may run on (its affinity mask on Linux)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def _add_xla_flag(name: str, flag: str) -> None:
     """Append `flag` to XLA_FLAGS unless XLA_FLAGS already sets `name` (the user's choice wins)."""
     flags = os.environ.get("XLA_FLAGS", "")

@@ -1,19 +1,21 @@
-"""The devices a body population or an env batch is split over (one mesh axis, on one host or, with
-jax.distributed, many), and fetching results that may live on other processes."""
+"""The one way misco-jax parallelises: a batch of bodies (an env batch or a PPO population) split over
+the devices of a 1-D mesh whose axis is 'bodies', each device running the same program on its slice
+with `jax.shard_map` and no exchange between devices. The same code serves XLA's host devices on a CPU
+(one process using every core), several GPUs, and several hosts under `jax.distributed`."""
 from __future__ import annotations
 
 import jax
 import numpy as np
-from jax.sharding import Mesh
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+AXIS = "bodies"
 
 
 def body_mesh(devices=None) -> Mesh:
     """A 1-D mesh named 'bodies' over `devices` (default: every device of every process)."""
-    return _mesh(jax.devices() if devices is None else devices, "bodies")
-
-
-def _mesh(devices, axis: str) -> Mesh:
-    return Mesh(np.asarray(list(devices)), (axis,))
+    if isinstance(devices, Mesh):
+        return devices
+    return Mesh(np.asarray(list(jax.devices() if devices is None else devices)), (AXIS,))
 
 
 def to_host(x) -> np.ndarray:
@@ -24,51 +26,52 @@ def to_host(x) -> np.ndarray:
     return np.asarray(x)
 
 
+def _specs(axes):
+    """0 -> split along the leading axis, None -> whole on every device, for a prefix pytree of axes."""
+    def spec(a):
+        if a not in (0, None):
+            raise ValueError(f"batch axes must be 0 or None, got {a!r}")
+        return PartitionSpec(AXIS) if a == 0 else PartitionSpec()
+
+    return jax.tree.map(spec, axes, is_leaf=lambda x: x is None)
+
+
 def shard_batch(tree, axes=0, devices=None):
-    """Place a batched pytree on `devices` (default: every local device), split along its batch axis.
+    """Place a batched pytree on a 'bodies' mesh (a Mesh, or devices; default: every local device).
 
     `axes` is 0 or None, or a prefix pytree of them (as `Env.batch_axes()` is for `EnvParams`): leaves
-    under 0 are split along their leading axis, leaves under None are copied whole to every device. A
-    program jitted over the result then runs one slice of the batch per device, side by side; on a
-    CPU that is how one process uses more than one core (XLA_FLAGS=--xla_force_host_platform_device_count=N
-    before JAX starts gives N host devices). Each env's result is the same as on one device. For the
-    simulator, `split_over_devices` runs the slices faster than a plain jit does."""
-    devices = jax.local_devices() if devices is None else list(devices)
-    mesh = _mesh(devices, "batch")
-    split = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("batch"))
-    whole = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    under 0 are split along their leading axis, leaves under None are copied whole to every device.
+    Under `jax.distributed` every process passes the same whole values. Raises ValueError when a batch
+    does not split evenly: pad it to a multiple of the device count (and mask the padding)."""
+    mesh = body_mesh(jax.local_devices() if devices is None else devices)
+    size = int(mesh.devices.size)
 
-    def place(axis, subtree):
-        if axis not in (0, None):
-            raise ValueError(f"shard_batch: batch axes must be 0 or None, got {axis!r}")
-
+    def place(spec, subtree):
         def put(x):
-            if axis == 0 and (np.ndim(x) == 0 or np.shape(x)[0] % len(devices)):
+            if spec != PartitionSpec() and (np.ndim(x) == 0 or np.shape(x)[0] % size):
                 raise ValueError(f"shard_batch: a batch of {np.shape(x)[:1] or 'a scalar'} does not split evenly "
-                                 f"over {len(devices)} devices; use a batch that is a multiple of {len(devices)}")
-            return jax.device_put(x, split if axis == 0 else whole)
+                                 f"over {size} devices; use a batch that is a multiple of {size}")
+            return jax.device_put(x, NamedSharding(mesh, spec))
 
         return jax.tree.map(put, subtree)
 
-    return jax.tree.map(place, axes, tree, is_leaf=lambda x: x is None)
+    return jax.tree.map(place, _specs(axes), tree, is_leaf=lambda x: isinstance(x, PartitionSpec))
 
 
-def split_over_devices(fn, in_axes, devices=None):
-    """`fn` (a function of batched arguments, every output batched on axis 0) run as one independent
-    slice of the batch per device: `jax.shard_map` over a 1-D mesh, no exchange between devices.
+def split_over_devices(fn, in_axes, devices=None, out_axes=0):
+    """`fn` (a function of batched arguments) run as one independent slice of the batch per device of a
+    'bodies' mesh (a Mesh, or devices; default: every local device): `jax.shard_map`, no exchange
+    between devices. Jit the result; place its inputs with `shard_batch` (or let jit move them).
 
-    `in_axes` is a tuple with one entry per argument, each 0, None or a prefix pytree of them (as for
-    `shard_batch`). Unlike a jit over `shard_batch`ed inputs, where XLA's partitioner turns every
-    batch-wide test (the contact tier's overflow check, the rigid clamp's loop bound) into a
-    cross-device all-reduce each substep, each device here tests its own slice, so the devices never
-    wait for each other. Each env's result is the same bits (tests/test_sharding.py). Jit the result;
-    place the inputs with `shard_batch` first. The batch must split evenly over the devices."""
-    mesh = _mesh(jax.local_devices() if devices is None else devices, "batch")
-    spec = jax.sharding.PartitionSpec
-
-    def specs(axes):
-        return jax.tree.map(lambda a: spec("batch") if a == 0 else spec(), axes, is_leaf=lambda x: x is None)
-
+    `in_axes` has one entry per argument and `out_axes` one for the output (default: every output
+    batched), each 0, None or a prefix pytree of them (as for `shard_batch`). Each device runs `fn`
+    on its slice as a single-device program would, so batch-wide tests inside `fn` (the contact
+    tier's overflow check, the rigid clamp's loop bound, a `lax.cond` on any member) are decided per
+    device and the devices never wait for each other (unlike a jit over sharded inputs, where XLA's
+    partitioner turns each into a cross-device all-reduce per substep). A member's result does not
+    depend on the split beyond float rounding of the vectorised maths (tests/test_sharding.py). Use
+    `jax.lax.axis_index('bodies')` inside `fn` for the device's index. The batch must split evenly."""
+    mesh = body_mesh(jax.local_devices() if devices is None else devices)
     # the simulator's scans start from unbatched flags, which shard_map's replication check rejects
-    return jax.shard_map(fn, mesh=mesh, in_specs=tuple(specs(a) for a in in_axes), out_specs=spec("batch"),
+    return jax.shard_map(fn, mesh=mesh, in_specs=tuple(_specs(a) for a in in_axes), out_specs=_specs(out_axes),
                          check_vma=False)

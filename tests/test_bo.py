@@ -195,5 +195,5 @@ def test_config_validation():
         bo.Config(ei_steps=0)
     with pytest.raises(ValueError, match="recheck_constraint"):
         bo.Config(recheck_constraint=1)
-    for preset, sizes in (("tiny", dict(pop_size=3, generations=2)), ("smoke", dict(pop_size=8, generations=2))):
+    for preset, sizes in (("tiny", dict(pop_size=3, generations=2)), ("smoke", dict(pop_size=6, generations=4))):
         bo.Config(**sizes, **bo.PRESET_OVERRIDES[preset])

@@ -76,3 +76,71 @@ def test_vmap_over_seeds_equals_separate_calls_with_x64_off(walker, x64_off):
     assert learner.env_state.sim.pos.dtype == jnp.float64
     assert learner.obs_rms.mean.dtype == jnp.float64 and learner.ret_rms.var.dtype == jnp.float64
     assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(learner.params))
+
+
+MESH_SCRIPT = r"""
+import os
+import sys
+import jax, jax.numpy as jnp, numpy as np
+import misco_jax
+from misco_jax.rl.config import PPOConfig
+from misco_jax.rl.ppo import make_train, train
+from misco_jax.sharding import body_mesh
+
+if os.environ.get("MISCO_JAX_CACHE"):  # the suite's persistent cache
+    misco_jax.configure(compilation_cache=os.environ["MISCO_JAX_CACHE"], min_compile_secs=0.5)
+assert len(jax.devices()) == 2 and not jax.config.jax_enable_x64
+spread = float(sys.argv[1])
+bodies = [[[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]],
+          [[3, 3, 3], [3, 0, 3]], [[3, 4, 3], [3, 0, 3], [3, 0, 3]]]
+env = misco_jax.make("Walker-v0")
+params = env.make_batch_params(bodies)
+config = PPOConfig(num_envs=2, num_steps=32, num_minibatches=2, update_epochs=2, num_updates=5, eval_interval=2,
+                   block_updates=2)
+keys = jax.random.split(jax.random.PRNGKey(3), 3)
+calls = []
+mesh = body_mesh()
+split = jax.jit(make_train(env, config, mesh=mesh, progress=lambda i, n: calls.append((int(i), int(n)))))
+a = split(keys, params)  # 3 members padded to 4: 2 per device
+b = jax.jit(make_train(env, config))(keys, params)  # the same 3 on one device
+assert a["fitness"].shape == (3,) and calls == [(0, 1), (1, 2), (2, 2)], (a["fitness"].shape, calls)
+assert a["learner"].env_state.sim.pos.dtype == jnp.float64 and a["learner"].obs_rms.mean.dtype == jnp.float64
+assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(a["learner"].params))
+
+def diff(x, y):
+    return max(float(np.max(np.abs(np.asarray(u, np.float64) - np.asarray(v, np.float64))))
+               for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
+
+member = lambda out, m: jax.tree.map(lambda x: x[m], out["controllers"].params)
+first = lambda out: np.stack([np.asarray(out[k])[:, 0] for k in ("policy_loss", "value_loss", "entropy")])
+np.testing.assert_allclose(first(a), first(b), rtol=1e-5, atol=1e-6)
+worst = max(diff(member(a, m), member(b, m)) for m in range(3))
+print("spread", worst)
+assert worst <= spread, worst
+# negative control: another member's result is far outside that spread
+other = diff(member(a, 0), member(b, 2))
+print("other member", other)
+assert other > 10 * spread
+# the host loop over the same sharded programs gives the same bits
+c, f, _ = train(keys, env, params, config, mesh=mesh)
+assert diff(c, a["controllers"]) == 0.0 and np.array_equal(f, np.asarray(a["fitness"]))
+print("OK")
+"""
+# A member trained on 2 host devices (2 per device, one a padding copy) against the same 3 members on
+# one device, 5 updates of these small settings: parameters differed by at most 1.07e-3 (float32
+# rounding of differently vectorised maths, amplified by training; measured on the 2-core AMD EPYC),
+# another member's by 0.93. The test allows 3x the measured spread.
+MESH_SPREAD = 3.3e-3
+
+
+def test_population_split_over_two_host_devices(cli_env):
+    """make_train(mesh=...) over 2 host devices, with x64 off in a fresh process, against one device."""
+    import os
+    import subprocess
+    import sys
+    env = dict(cli_env)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    proc = subprocess.run([sys.executable, "-c", MESH_SCRIPT, str(MESH_SPREAD)], cwd=root, env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("OK"), proc.stdout[-2000:] + proc.stderr[-3000:]

@@ -49,7 +49,7 @@ def test_ab_select_elites_then_softmax_draws():
 def test_batch_slots_hold_every_batch_the_pool_can_reach():
     from misco_jax.algorithms.pool import batch_slots
     assert batch_slots(50, 1000) == 50 and batch_slots(50, 16) == 8 and batch_slots(50, 1) == 1
-    capacity = 16  # the smoke preset's pool: 8 bodies x 2 generations
+    capacity = 16  # a pool of 8 bodies x 2 generations
     fitness = jnp.linspace(0.0, 1.0, capacity)
     for count in range(capacity + 1):
         idx, mask = ab_select(jax.random.PRNGKey(count), fitness, count, max_batch=50, max_elites=35, elites=True,
@@ -127,29 +127,6 @@ def _run_cli(args, env, **kw):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
-def _children(pid):
-    """Process ids whose parent is pid (Linux /proc)."""
-    out = []
-    for entry in os.listdir("/proc"):
-        if entry.isdigit():
-            try:
-                with open(f"/proc/{entry}/stat") as fh:
-                    stat = fh.read()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(entry))
-    return out
-
-
-def _alive(pid):
-    try:
-        with open(f"/proc/{pid}/stat") as fh:
-            return fh.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except OSError:
-        return False
-
-
 def _evaluations(path):
     with open(os.path.join(path, "evaluations.jsonl")) as fh:
         return [{k: r[k] for k in ("task", "generation", "body", "fitness")} for r in map(json.loads, fh)]
@@ -158,7 +135,7 @@ def _evaluations(path):
 def test_kill_and_resume_gives_the_same_run(tmp_path, cli_env):
     base = ["--preset", "tiny", "--tasks", "Walker-v0", "--generations", "3", "--seed", "4"]
     full = tmp_path / "full"
-    proc = _run_cli(base + ["--out", str(full), "--workers", "1"], cli_env)
+    proc = _run_cli(base + ["--out", str(full)], cli_env)
     out, err = proc.communicate(timeout=900)
     assert proc.returncode == 0, err[-3000:]
     for name in ("config.json", "evaluations.jsonl", "pool.npz", "best/Walker-v0.png", "best/Walker-v0.gif",
@@ -166,24 +143,17 @@ def test_kill_and_resume_gives_the_same_run(tmp_path, cli_env):
         assert (full / name).exists(), name
     assert "| Walker-v0 | 9 |" in err  # the closing summary table
 
-    # The killed and resumed run trains in two worker processes (the full one in-process): the results
-    # must not depend on that, and the workers must not outlive their killed parent.
+    # killed with SIGKILL just after a checkpoint, then resumed: the same run as the straight one
     killed = tmp_path / "killed"
-    proc = _run_cli(base + ["--out", str(killed), "--workers", "2"], cli_env)
+    proc = _run_cli(base + ["--out", str(killed)], cli_env)
     deadline = time.time() + 900
     while time.time() < deadline and not (killed / "checkpoints" / "1").exists():
         time.sleep(0.2)
     time.sleep(1.0)
-    workers = _children(proc.pid)
     proc.send_signal(signal.SIGKILL)
     proc.communicate()
     assert not (killed / "plots").exists(), "the run finished before it could be killed"
-    assert workers, "the run started no worker processes"
-    deadline = time.time() + 30
-    while time.time() < deadline and any(_alive(pid) for pid in workers):
-        time.sleep(0.2)
-    assert not any(_alive(pid) for pid in workers), "worker processes outlived the killed run"
-    proc = _run_cli(base + ["--out", str(killed), "--resume", "--workers", "2"], cli_env)
+    proc = _run_cli(base + ["--out", str(killed), "--resume"], cli_env)
     out, err = proc.communicate(timeout=900)
     assert proc.returncode == 0, err[-3000:]
     assert _evaluations(killed) == _evaluations(full)

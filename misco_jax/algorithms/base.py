@@ -27,7 +27,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from misco_jax.rl.config import PPOConfig
-from misco_jax.sharding import to_host
 from misco_jax.sim.numerics import with_x64
 
 
@@ -171,26 +170,13 @@ class Evaluation:
     export: Callable[[int], dict]  # i -> the npz arrays of body i's controller (rl.controller layout)
 
 
-def bucket_size(n: int, multiple: int = 8) -> int:
-    """Round a batch up so a few shapes serve every generation (each shape compiles once).
-
-    A batch of exactly 2 members is never returned: XLA-CPU compiles the per-member float32 network maths
-    of a 2-member batch differently. With MISCO's PPO settings, batches of 1, 5, 7, 12, 13 and 25 sampled
-    Walker bodies gave each body the same result bit for bit, and so did 3 against 8 and 13 against 16;
-    2 did not. That is measured, not guaranteed for other shapes (tests/test_ppo.py's tiny rollouts agree
-    only to ~1e-6), which is why runs pad to multiples of 8, where it was measured first."""
-    size = max(multiple, -(-n // multiple) * multiple)
-    return 3 if size == 2 else size
-
-
-def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *, mesh=None, progress=None,
-                 pad_multiple: int = 8) -> Evaluation:
+def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *, mesh=None,
+                 progress=None) -> Evaluation:
     """Train one PPO controller per body (population PPO, every member seeded `ppo_seed`).
 
-    The batch is padded (with copies of the first body, whose results are dropped) to a multiple of
-    `pad_multiple` per device, so generations of varying size reuse compiled programs and the body axis
-    splits evenly. With a mesh (axis 'bodies'), the population is sharded
-    over its devices; every member is independent, so results do not depend on the split."""
+    With a mesh (axis 'bodies', sharding.body_mesh), the population trains as one slice per device
+    (`shard_map`): on a CPU with host devices that is how one process uses every core. Every member is independent: a body's result depends on its batch only through float32
+    rounding of the vectorised network maths (tests/test_make_train.py measures it)."""
     import misco_jax
     from misco_jax.rl.controller import export_controller
     from misco_jax.rl.ppo import train as ppo_train
@@ -198,68 +184,30 @@ def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *
     n = len(bodies)
     if n == 0:
         return Evaluation(np.zeros(0), np.zeros(0, bool), lambda i: {})
-    # A body's result does not depend on how many others share its batch or device, except in a batch of
-    # exactly 2 (see bucket_size). The default multiple of 8 also lets generations of varying size share
-    # a few compiled programs; pad_multiple=1 trains exactly the bodies given (a fixed population).
-    multiple = pad_multiple * (int(mesh.devices.size) if mesh is not None else 1)
-    padded = np.concatenate([bodies, np.repeat(bodies[:1], bucket_size(n, multiple) - n, axis=0)])
     env = misco_jax.make(task)
-    env_params = env.make_batch_params(list(padded))
-    keys = jnp.stack([jax.random.PRNGKey(ppo_seed)] * len(padded))
-    host_params = env_params
+    env_params = env.make_batch_params(list(bodies))
+    keys = jnp.stack([jax.random.PRNGKey(ppo_seed)] * n)
     controllers, fitness, metrics = ppo_train(keys, env, env_params, ppo, progress=progress, mesh=mesh)
-    fitness = to_host(fitness).astype(np.float64)[:n]
-    overflow = to_host(metrics["contact_overflow"])[:n] > 0
+    fitness = np.asarray(fitness, np.float64)
+    overflow = np.asarray(metrics["contact_overflow"]) > 0
 
     def export(i: int) -> dict:
-        member = host_params.replace(body=jax.tree.map(lambda x: np.asarray(x)[i], host_params.body))
-        return export_controller(env, member, jax.tree.map(lambda x: to_host(x)[i], controllers), bodies[i],
+        member = env_params.replace(body=jax.tree.map(lambda x: np.asarray(x)[i], env_params.body))
+        return export_controller(env, member, jax.tree.map(lambda x: np.asarray(x)[i], controllers), bodies[i],
                                  obs_clip=ppo.hyper.obs_clip, obs_eps=ppo.hyper.norm_eps)
 
     return Evaluation(fitness, overflow, export)
 
 
-def evaluate_in_pool(pool, task_bodies: dict, ppo: PPOConfig, seed: int, progress=None, *,
-                     pad_multiple: int = 8) -> dict:
-    """Every task's bodies trained by a workers.WorkerPool, each task cut into about one job per worker.
-
-    Jobs are multiples of `pad_multiple` bodies (the last one padded), as ppo_evaluate pads them: 8 lets
-    generations of varying size reuse compiled programs; 1 splits a fixed population evenly with no
-    padding (25 bodies on 2 workers: 13 + 12 rather than 16 + 9 padded to 16). Results are the same.
-    Returns {task: (Evaluation, seconds)}, seconds being the summed training time of the task's jobs."""
-    from misco_jax.algorithms.workers import chunk_sizes
-    jobs, owner = [], []
-    for task, bodies in task_bodies.items():
-        start = 0
-        for size in chunk_sizes(len(bodies), pool.workers, pad_multiple):
-            jobs.append((task, bodies[start:start + size], size / len(bodies)))
-            owner.append(task)
-            start += size
-    results = pool.evaluate(jobs, ppo, seed, progress=progress, pad_multiple=pad_multiple)
-    out = {}
-    for task, bodies in task_bodies.items():
-        parts = [r for r, t in zip(results, owner) if t == task]
-        controllers = [c for r in parts for c in r["controllers"]]
-        ev = Evaluation(np.concatenate([r["fitness"] for r in parts]) if parts else np.zeros(0),
-                        np.concatenate([r["contact_overflow"] for r in parts]) if parts else np.zeros(0, bool),
-                        lambda i, c=controllers: c[i])
-        out[task] = (ev, sum(r["seconds"] for r in parts))
-    return out
-
-
-def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None, pool=None):
+def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None):
     """One generation of several runs at once: members is a list of (algorithm, state).
 
     Every run asks; the bodies of each task that need training are concatenated across runs into one PPO
-    population (the runs must share the PPO settings); then every run is told its fitness. With a
-    workers.WorkerPool (`pool`, exclusive with a mesh and a custom `evaluate`), the tasks' populations are
-    trained in its worker processes side by side, with the same results. Returns a list of
+    population (the runs must share the PPO settings), trained over the mesh's devices if one is given;
+    then every run is told its fitness. Returns a list of
     (new state, report), report['tasks'][task] holding bodies, fitness, seconds (the task's training time,
     shared out per body), best_controller (export of the run's fittest new body, or None), contact_overflow
     and the proposal's stats."""
-    if pool is not None and (mesh is not None or evaluate is not ppo_evaluate):
-        raise ValueError("run_generation: a worker pool trains with ppo_evaluate on one device per worker; "
-                         "pass either pool or mesh / evaluate")
     if not members:
         return []
     ppo, seed = members[0][0].config.ppo, members[0][0].config.ppo_seed
@@ -284,14 +232,11 @@ def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None, 
                     bodies.append(props[task].bodies[i])
         wheres[task] = where
         task_bodies[task] = np.stack(bodies) if bodies else np.zeros((0, 5, 5), np.int64)
-    if pool is not None:
-        evaluated = evaluate_in_pool(pool, task_bodies, ppo, seed, progress=progress)
-    else:
-        evaluated = {}
-        for task in tasks:
-            t0 = time.perf_counter()
-            ev = evaluate(task, task_bodies[task], ppo, seed, mesh=mesh, progress=progress)
-            evaluated[task] = (ev, time.perf_counter() - t0)
+    evaluated = {}
+    for task in tasks:
+        t0 = time.perf_counter()
+        ev = evaluate(task, task_bodies[task], ppo, seed, mesh=mesh, progress=progress)
+        evaluated[task] = (ev, time.perf_counter() - t0)
     for task in tasks:
         where = wheres[task]
         ev, seconds = evaluated[task]

@@ -33,6 +33,7 @@ from misco_jax.envs.env import ACTION_HIGH, ACTION_LOW, Env, EnvParams, EnvState
 from misco_jax.rl import networks as nets
 from misco_jax.rl.config import PPOConfig, PPOHyperparams, lr_at
 from misco_jax.rl.normalize import RunningMeanStd, init_rms, normalize, scale_reward, update_rms
+from misco_jax.sharding import AXIS, shard_batch, split_over_devices, to_host
 from misco_jax.sim.numerics import with_x64
 
 NO_EVAL, PERIODIC_EVAL, FORCED_EVAL = 0, 1, 2
@@ -298,7 +299,60 @@ def finish(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyperpar
     return saved, fitness, evaluate(saved, env, env_params, eval_key, hyper)
 
 
-def make_train(env: Env, config: PPOConfig, *, progress=None):
+def _schedule(config: PPOConfig):
+    """Per block of config.blocks(): updates that run (n_active) and the evaluation mode."""
+    blocks = config.blocks()
+    n_active = np.array([n for _, n, _ in blocks], np.int32)
+    modes = np.array([FORCED_EVAL if i == len(blocks) - 1 else (PERIODIC_EVAL if at_eval else NO_EVAL)
+                      for i, (_, _, at_eval) in enumerate(blocks)], np.int32)
+    return n_active, modes
+
+
+def _eval_keys(keys):
+    return jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)  # fixed per member: EvoGym's eval env seed
+
+
+def _population_programs(env: Env, config: PPOConfig, mesh=None):
+    """init, block and finish over a whole population (vmapped over members); with a mesh, each runs as
+    one slice of the population per device of its 'bodies' axis (sharding.split_over_devices)."""
+    axes = Env.batch_axes()
+
+    def init(keys, env_params, hyper):
+        return jax.vmap(lambda k, p, h: init_learner(k, env, p, h, config), in_axes=(0, axes, 0))(
+            keys, env_params, hyper)
+
+    def block(ls, env_params, hyper, eval_keys, n_active, eval_mode):
+        return jax.vmap(lambda s, p, h, k: run_block(s, env, p, h, k, n_active, eval_mode, config),
+                        in_axes=(0, axes, 0, 0))(ls, env_params, hyper, eval_keys)
+
+    def fin(ls, env_params, hyper, eval_keys):
+        return jax.vmap(lambda s, p, h, k: finish(s, env, p, h, k, config), in_axes=(0, axes, 0, 0))(
+            ls, env_params, hyper, eval_keys)
+
+    if mesh is None:
+        return init, block, fin
+    return (split_over_devices(init, (0, axes, 0), mesh),
+            split_over_devices(block, (0, axes, 0, 0, None, None), mesh),
+            split_over_devices(fin, (0, axes, 0, 0), mesh))
+
+
+def _padded(args, axes, mesh):
+    """Pad every member axis (0 in `axes`) with copies of member 0 to a multiple of the mesh's size, so
+    the population splits evenly; the copies train like any member and their results are dropped."""
+    if mesh is None:
+        return args
+    size = int(mesh.devices.size)
+
+    def pad(axis, subtree):
+        def one(x):
+            extra = -x.shape[0] % size
+            return x if axis is None or not extra else jnp.concatenate([x, jnp.repeat(x[:1], extra, axis=0)])
+        return jax.tree.map(one, subtree)
+
+    return jax.tree.map(pad, axes, args, is_leaf=lambda x: x is None)
+
+
+def make_train(env: Env, config: PPOConfig, *, progress=None, mesh=None):
     """`train(key, env_params, hyper)`: a whole population's PPO training as one pure function.
 
     Every update, evaluation point and the fitness protocol run inside it (a `lax.scan` over
@@ -310,23 +364,54 @@ def make_train(env: Env, config: PPOConfig, *, progress=None):
     env.make_batch_params. hyper: PPOHyperparams with scalar or (B,) fields (default: config.hyper);
     validate concrete values with `hyper.validate()` first (traced values cannot be checked).
     progress: optional callable(block, updates_in_block), called through `jax.debug.callback` after
-    each block (also under jit; under vmap, once per vmapped instance).
+    each block (also under jit; under vmap, once per vmapped instance). mesh: a 'bodies' mesh
+    (sharding.body_mesh) to train one slice of the population per device (`shard_map`); a population
+    that does not split evenly is padded with copies of member 0 whose results are dropped, and
+    progress is reported by the first device.
 
     Returns a dict of arrays with a leading member axis B: controllers (a Controller pytree), fitness
     (B,), and the curves of train() (each (B, num_updates)), eval_return (B, n_evals), final_return,
     episodes, contact_overflow, and learner (the final LearnerState); eval_updates (n_evals,) is the
-    same for every member. The result equals `train()`'s (the host loop over the same blocks) bit for
-    bit; vmapped over seeds, float32 rounding differs with the batch size (see DEVELOPERS.md)."""
+    same for every member. Without a mesh the result equals `train()`'s (the host loop over the same
+    blocks) bit for bit; a member's result depends on its batch (size, split) only through float32
+    rounding (see DEVELOPERS.md)."""
     blocks = config.blocks()
     static = dataclasses.replace(config, hyper=PPOHyperparams())
-    n_active = np.array([n for _, n, _ in blocks], np.int32)
-    modes = np.array([FORCED_EVAL if i == len(blocks) - 1 else (PERIODIC_EVAL if at_eval else NO_EVAL)
-                      for i, (_, _, at_eval) in enumerate(blocks)], np.int32)
+    n_active, modes = _schedule(config)
     # (block, slot) of each real update in the padded (blocks, block_length) curves; evaluated blocks
     keep = np.concatenate([i * static.block_length + np.arange(n) for i, (_, n, _) in enumerate(blocks)])
     evaluated = np.flatnonzero(modes != NO_EVAL)
     eval_updates = np.array([blocks[i][0] + blocks[i][1] - 1 for i in evaluated], np.int32)
+    init, block, fin = _population_programs(env, static)
     axes = Env.batch_axes()
+
+    def report(i, n, device):
+        if device == 0:
+            progress(i, n)
+
+    def population_fn(keys, env_params, hyper):
+        population = int(keys.shape[0])
+        eval_keys = _eval_keys(keys)
+        ls = init(keys, env_params, hyper)
+
+        def one_block(ls, xs):
+            i, n, mode = xs
+            ls, metrics, score = block(ls, env_params, hyper, eval_keys, n, mode)
+            if progress is not None:
+                device = jax.lax.axis_index(AXIS) if mesh is not None else 0
+                jax.debug.callback(report, i, n, device)
+            return ls, (metrics, score)
+
+        ls, (curves, scores) = jax.lax.scan(one_block, ls, (jnp.arange(len(blocks)), n_active, modes))
+        controllers, fitness, final_return = fin(ls, env_params, hyper, eval_keys)
+        # curves: {name: (blocks, B, block_length)} -> (B, num_updates) of the real updates
+        metrics = {k: jnp.moveaxis(v, 0, 1).reshape(population, -1)[:, keep] for k, v in curves.items()}
+        return dict(controllers=controllers, fitness=fitness, final_return=final_return,
+                    eval_return=jnp.moveaxis(scores[evaluated], 0, 1), episodes=ls.episodes_done,
+                    contact_overflow=ls.contact_overflow, learner=ls, **metrics)
+
+    if mesh is not None:
+        population_fn = split_over_devices(population_fn, (0, axes, 0), mesh)
 
     @with_x64
     def train_fn(key, env_params: EnvParams, hyper: PPOHyperparams | None = None):
@@ -334,57 +419,32 @@ def make_train(env: Env, config: PPOConfig, *, progress=None):
         keys = _member_keys(key, population)
         hyper = config.hyper if hyper is None else hyper
         hyper = jax.tree.map(lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (population,)), hyper)
-        eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)  # fixed per member: EvoGym's eval seed
-        ls = jax.vmap(lambda k, p, h: init_learner(k, env, p, h, static), in_axes=(0, axes, 0))(
-            keys, env_params, hyper)
-
-        def one_block(ls, xs):
-            i, n, mode = xs
-            ls, metrics, score = jax.vmap(lambda s, p, h, k: run_block(s, env, p, h, k, n, mode, static),
-                                          in_axes=(0, axes, 0, 0))(ls, env_params, hyper, eval_keys)
-            if progress is not None:
-                jax.debug.callback(progress, i, n)
-            return ls, (metrics, score)
-
-        ls, (curves, scores) = jax.lax.scan(one_block, ls, (jnp.arange(len(blocks)), n_active, modes))
-        controllers, fitness, final_return = jax.vmap(lambda s, p, h, k: finish(s, env, p, h, k, static),
-                                                      in_axes=(0, axes, 0, 0))(ls, env_params, hyper, eval_keys)
-        # curves: {name: (blocks, B, block_length)} -> (B, num_updates) of the real updates
-        metrics = {k: jnp.moveaxis(v, 0, 1).reshape(population, -1)[:, keep] for k, v in curves.items()}
-        return dict(controllers=controllers, fitness=fitness, final_return=final_return,
-                    eval_return=jnp.moveaxis(scores[evaluated], 0, 1), eval_updates=jnp.asarray(eval_updates),
-                    episodes=ls.episodes_done, contact_overflow=ls.contact_overflow, learner=ls, **metrics)
+        out = population_fn(*_padded((keys, env_params, hyper), (0, axes, 0), mesh))
+        out = jax.tree.map(lambda x: x[:population], out)
+        return dict(out, eval_updates=jnp.asarray(eval_updates))
 
     return train_fn
 
 
 class PopulationTrainer:
-    """The compiled programs for one (env, config): init, a block of updates, and finish, each vmapped
-    over the population. Bodies, keys and hyperparameters are arguments, so none of them recompiles.
-
-    With a mesh (axis 'bodies'), the population is split over its devices after initialisation, each
-    device training its own slice with the same programs (see _split)."""
+    """The compiled programs for one (env, config): init, a block of updates, and finish, each over the
+    whole population; `run` is the host loop over config.blocks() (a progress bar between blocks) that
+    `make_train` runs as one `lax.scan`. Bodies, keys and hyperparameters are arguments, so none of
+    them recompiles. With a mesh (axis 'bodies'), every program trains one slice of the population per
+    device (`shard_map`; padded to split evenly, see _padded), and results come back to every process."""
 
     def __init__(self, env: Env, config: PPOConfig, mesh=None):
         self.env, self.config, self.mesh = env, config, mesh
-        axes = Env.batch_axes()
         self.trace_counts = {"init": 0, "block": 0, "finish": 0}
+        programs = _population_programs(env, config, mesh)
 
-        def init(keys, env_params, hyper):
-            self.trace_counts["init"] += 1
-            return jax.vmap(lambda k, p, h: init_learner(k, env, p, h, config), in_axes=(0, axes, 0))(
-                keys, env_params, hyper)
+        def counted(name, fn):
+            def traced(*args):
+                self.trace_counts[name] += 1
+                return fn(*args)
+            return traced
 
-        def block(ls, env_params, hyper, eval_keys, n_active, eval_mode):
-            self.trace_counts["block"] += 1
-            return jax.vmap(lambda s, p, h, k: run_block(s, env, p, h, k, n_active, eval_mode, config),
-                            in_axes=(0, axes, 0, 0))(ls, env_params, hyper, eval_keys)
-
-        def fin(ls, env_params, hyper, eval_keys):
-            self.trace_counts["finish"] += 1
-            return jax.vmap(lambda s, p, h, k: finish(s, env, p, h, k, config), in_axes=(0, axes, 0, 0))(
-                ls, env_params, hyper, eval_keys)
-
+        init, block, fin = (counted(n, f) for n, f in zip(("init", "block", "finish"), programs))
         self.init = jax.jit(init)
         self.block = jax.jit(block, donate_argnums=0)
         self.finish = jax.jit(fin)
@@ -393,13 +453,22 @@ class PopulationTrainer:
     def _signature(keys, env_params, hyper):
         return jax.tree.map(lambda x: (jnp.shape(x), jnp.result_type(x)), (keys, env_params, hyper))
 
+    def _place(self, keys, env_params, hyper):
+        """Pad the population to split evenly over the mesh (see _padded) and place its slices."""
+        if self.mesh is None:
+            return keys, env_params, hyper
+        axes = (0, Env.batch_axes(), 0)
+        return shard_batch(_padded((keys, env_params, hyper), axes, self.mesh), axes, self.mesh)
+
     @with_x64
     def compile(self, keys, env_params, hyper) -> float:
         """Compile the three programs ahead of time for these shapes (run() then uses them); returns seconds."""
         t0 = time.perf_counter()
+        signature = self._signature(keys, env_params, hyper)
+        keys, env_params, hyper = self._place(keys, env_params, hyper)
         ls_shape = jax.eval_shape(self.init, keys, env_params, hyper)
         i32 = jnp.int32(0)
-        self._compiled = (self._signature(keys, env_params, hyper),
+        self._compiled = (signature,
                           self.init.lower(keys, env_params, hyper).compile(),
                           self.block.lower(ls_shape, env_params, hyper, keys, i32, i32).compile(),
                           self.finish.lower(ls_shape, env_params, hyper, keys).compile())
@@ -414,70 +483,30 @@ class PopulationTrainer:
     @with_x64
     def run(self, keys, env_params: EnvParams, hyper: PPOHyperparams, progress=None) -> TrainResult:
         config = self.config
+        population = int(keys.shape[0])
         init, block, finish = self._programs(keys, env_params, hyper)
-        eval_keys = jax.vmap(lambda k: jax.random.fold_in(k, 2))(keys)  # fixed per member: EvoGym's eval env seed
+        keys, env_params, hyper = self._place(keys, env_params, hyper)
+
+        def host(x):  # the population's members, padding dropped, on every process
+            return to_host(x)[:population]
+
+        eval_keys = _eval_keys(keys)
         ls = init(keys, env_params, hyper)
-        groups = [(ls, env_params, hyper, eval_keys)]
-        if self.mesh is not None:
-            groups = self._split(groups[0])
         curves, eval_updates, eval_scores = [], [], []
-        blocks = config.blocks()
-        for i, (first, n, at_eval_point) in enumerate(blocks):
-            mode = FORCED_EVAL if i == len(blocks) - 1 else (PERIODIC_EVAL if at_eval_point else NO_EVAL)
-            outs = [block(g[0], *g[1:], jnp.int32(n), jnp.int32(mode)) for g in groups]  # async: devices overlap
-            groups = [(o[0],) + g[1:] for o, g in zip(outs, groups)]
-            curves.append(self._gather([jax.tree.map(lambda m: np.asarray(m)[:, :n], o[1]) for o in outs]))
+        for (first, n, _), mode in zip(config.blocks(), _schedule(config)[1]):
+            ls, block_metrics, score = block(ls, env_params, hyper, eval_keys, jnp.int32(n), jnp.int32(mode))
+            curves.append(jax.tree.map(lambda m: host(m)[:, :n], block_metrics))
             if mode != NO_EVAL:
                 eval_updates.append(first + n - 1)
-                eval_scores.append(self._gather([np.asarray(o[2]) for o in outs]))
+                eval_scores.append(host(score))
             if progress is not None:
-                progress(n, groups[0][0])
-        finished = [finish(*g) for g in groups]
-        controllers, fitness, final_return = self._gather([jax.tree.map(np.asarray, f) for f in finished])
-        ls_parts = [jax.tree.map(np.asarray, (g[0].episodes_done, g[0].contact_overflow)) for g in groups]
-        episodes, overflow = self._gather(ls_parts)
+                progress(n, ls)
+        controllers, fitness, final_return = jax.tree.map(host, finish(ls, env_params, hyper, eval_keys))
         metrics = {k: np.concatenate([c[k] for c in curves], axis=1) for k in METRICS}
         metrics.update(final_return=final_return, eval_updates=np.asarray(eval_updates),
-                       eval_return=np.stack(eval_scores, axis=1), episodes=episodes, contact_overflow=overflow,
-                       env_steps=config.env_steps * int(keys.shape[0]))
+                       eval_return=np.stack(eval_scores, axis=1), episodes=host(ls.episodes_done),
+                       contact_overflow=host(ls.contact_overflow), env_steps=config.env_steps * population)
         return TrainResult(controllers=controllers, fitness=fitness, metrics=metrics)
-
-    def _split(self, group):
-        """The population cut into one equal slice per mesh device, each slice committed to its device.
-
-        Each device then runs the same single-device programs as an unsplit run, on its slice, and
-        async dispatch overlaps them. A body's result equals the unsplit run's bit for bit as long as
-        every slice is a multiple of 8 members (XLA-CPU then vectorises the per-member float32 maths
-        alike at any batch size). Not shard_map: its partitioned programs compile differently and
-        drift at float32 rounding, and GSPMD turns the evaluation's while loops into per-iteration
-        all-reduces that deadlock XLA-CPU's host devices. Initialisation (LAPACK's SVD, which also
-        deadlocks when several host devices call it at once) runs before the split, on one device.
-        With jax.distributed, a process runs only the slices of its own devices."""
-        devices = list(self.mesh.devices.flat)
-        ls, env_params, hyper, eval_keys = group
-        n = int(eval_keys.shape[0])
-        if n % len(devices):
-            raise ValueError(f"a population of {n} does not split over {len(devices)} devices; pad it")
-        m = n // len(devices)
-        per_member = jax.tree.map(np.asarray, (ls, env_params.body, hyper, eval_keys))
-        terrain = jax.tree.map(np.asarray, env_params.terrain)
-        groups = []
-        for i, device in enumerate(devices):
-            if device.process_index != jax.process_index():
-                continue
-            ls_i, body_i, hyper_i, keys_i = jax.tree.map(lambda x: x[i * m:(i + 1) * m], per_member)
-            placed = jax.device_put((ls_i, env_params.replace(body=body_i, terrain=terrain), hyper_i, keys_i), device)
-            groups.append(placed)
-        return groups
-
-    @staticmethod
-    def _gather(parts):
-        """Concatenate per-device results along the member axis (all processes' parts, in device order)."""
-        joined = jax.tree.map(lambda *xs: np.concatenate(xs, axis=0), *parts)
-        if jax.process_count() > 1:
-            from jax.experimental import multihost_utils
-            joined = jax.tree.map(np.asarray, multihost_utils.process_allgather(joined, tiled=True))
-        return joined
 
 
 @functools.lru_cache(maxsize=16)
@@ -536,6 +565,4 @@ def prepare(key, env: Env, bodies, config: PPOConfig = PPOConfig(), hyper: PPOHy
     keys = _member_keys(key, population)
     hyper = (config.hyper if hyper is None else hyper).validate().as_arrays(population)
     static = dataclasses.replace(config, hyper=PPOHyperparams())
-    if mesh is not None and population % mesh.devices.size:
-        raise ValueError(f"a population of {population} does not split over {mesh.devices.size} devices; pad it")
     return trainer_for(env, static, mesh), (keys, env_params, hyper)
