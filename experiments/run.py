@@ -21,6 +21,7 @@ from misco_jax.envs.tasks import TASKS
 from misco_jax.io import atomic_write_bytes, atomic_write_json
 from misco_jax.rl.config import PPOConfig
 from misco_jax.rl.controller import LoadedController, actor_action, load_controller, save_controller
+from misco_jax.sharding import population_mesh
 
 PRESETS = {
     "paper": dict(pop_size=25, generations=40, ppo=PPOConfig()),
@@ -70,13 +71,6 @@ def _positive_int(text: str) -> int:
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be 1 or more, got {value}")
     return value
-
-
-def body_mesh_or_none(devices=None):
-    """A 'bodies' mesh over `devices` (default: every device) when there are several, else None."""
-    from misco_jax.sharding import body_mesh
-    devices = jax.devices() if devices is None else list(devices)
-    return body_mesh(devices) if len(devices) > 1 else None
 
 
 def preset_fields(algo: str, preset: str, generations=None) -> dict:
@@ -369,7 +363,7 @@ def main(argv=None) -> int:
     total = config.budget * len(config.tasks)
     bar = tqdm(total=total, initial=run.evaluations(), desc=f"{args.algo} evaluations", unit="eval", file=sys.stderr,
                disable=args.no_progress)
-    mesh = body_mesh_or_none()
+    mesh = population_mesh()
     while not run.done:
         train_bar = tqdm(total=config.ppo.num_updates * len(config.tasks), desc=f"gen {int(run.state.generation)} PPO",
                          unit="update", file=sys.stderr, leave=False, disable=args.no_progress)

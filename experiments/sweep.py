@@ -20,11 +20,12 @@ import time
 import misco_jax  # noqa: F401
 import jax
 
-from experiments.run import (PRESETS, Run, RunError, body_mesh_or_none, build_config, configure_process,
+from experiments.run import (PRESETS, Run, RunError, build_config, configure_process,
                              print_summary)
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.misco import GROUPS
+from misco_jax.sharding import population_mesh
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -84,7 +85,7 @@ def main(argv=None) -> int:
     devices = jax.devices() if args.devices is None else jax.local_devices()[:args.devices]
     if args.devices is not None and len(devices) < args.devices:
         parser.error(f"--devices {args.devices}: only {len(devices)} local devices")
-    mesh = body_mesh_or_none(devices)
+    mesh = population_mesh(devices)
     log = (lambda m: print(m, file=sys.stderr)) if primary else (lambda m: None)
     log(f"sweep: {len(runs)} runs on {len(devices)} device(s) ({devices[0].platform})")
     t0 = time.perf_counter()

@@ -11,12 +11,14 @@ import misco_jax
 import jax
 import numpy as np
 
+from experiments.run import configure_process
 from misco_jax.envs.tasks import TASKS
 from misco_jax.io import atomic_write_json
 from misco_jax.rl.config import PROTOCOLS, PPOConfig, PPOHyperparams
 from misco_jax.rl.controller import LoadedController, closed_loop_returns, export_controller, save_controller
 from misco_jax.rl.ppo import train
 from misco_jax.sim.body import as_body_grid
+from misco_jax.sharding import population_mesh
 from misco_jax.sim.scene import Capacity
 
 
@@ -59,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> list[dict]:
     args = build_parser().parse_args(argv)
-    misco_jax.configure(x64=True)  # before any JAX computation: float64 host code, XLA-CPU flags
+    misco_jax.configure(x64=True)  # float64 host code (the command line configures the rest, below)
     try:
         bodies = parse_bodies(args.bodies)
         config = PPOConfig(num_updates=args.updates, eval_interval=args.eval_interval, protocol=args.protocol,
@@ -82,7 +84,8 @@ def main(argv=None) -> list[dict]:
         from tqdm import tqdm
         bar = tqdm(total=config.num_updates, desc=f"PPO {args.task} x{len(members)}", unit="update", file=sys.stderr)
     t0 = time.perf_counter()
-    controllers, fitness, metrics = train(keys, env, env_params, config,
+    # the members split over every device (on a CPU, one host device per core): one process, every core
+    controllers, fitness, metrics = train(keys, env, env_params, config, mesh=population_mesh(),
                                           progress=(lambda n, _: bar.update(n)) if bar else None)
     seconds = time.perf_counter() - t0
     if bar:
@@ -127,4 +130,5 @@ def main(argv=None) -> list[dict]:
 
 
 if __name__ == "__main__":
+    configure_process()  # before any JAX computation: the cache, one host device per core, float64 host code
     main()

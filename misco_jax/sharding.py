@@ -18,6 +18,13 @@ def body_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(list(jax.devices() if devices is None else devices)), (AXIS,))
 
 
+def population_mesh(devices=None):
+    """A 'bodies' mesh over `devices` (default: every device) when there are several, else None (one
+    device: the population's programs run unsplit, with no shard_map)."""
+    devices = list(jax.devices() if devices is None else devices)
+    return body_mesh(devices) if len(devices) > 1 else None
+
+
 def to_host(x) -> np.ndarray:
     """A (possibly multi-process) array as one numpy array on every process."""
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
