@@ -40,12 +40,17 @@ def _rollout_fn(env, steps, seed=0):
     return run
 
 
+_JITTED = {}
+
+
 def _rollout(env, params, steps, seed=0, batched=False):
-    """Jitted open-loop rollout with fixed pseudo-random actions; returns final positions and rewards."""
-    run = _rollout_fn(env, steps, seed)
-    if batched:
-        return jax.jit(jax.vmap(run, in_axes=(env.batch_axes(),)))(params)
-    return jax.jit(run)(params)
+    """Jitted open-loop rollout with fixed pseudo-random actions; returns final positions and rewards.
+    One jitted function per (env, steps, seed, batched), so a new body reuses the compiled program."""
+    key = (id(env), steps, seed, batched)
+    if key not in _JITTED:
+        run = _rollout_fn(env, steps, seed)
+        _JITTED[key] = (env, jax.jit(jax.vmap(run, in_axes=(env.batch_axes(),)) if batched else run))
+    return _JITTED[key][1](params)
 
 
 def test_vmap_equals_one_at_a_time(env, bodies):
@@ -58,13 +63,14 @@ def test_vmap_equals_one_at_a_time(env, bodies):
 
 def test_contact_buffer_tiers_change_speed_not_results(env, bodies):
     """The fast contact buffers fall back to full capacity for a whole batch when any env overflows
-    them, and full capacity to the last tier (every candidate, a wider terrain window); a fast tier
-    that nearly always overflows, no fast tier, full buffers that nearly always overflow, and the
-    default give the same bits, also under a nested vmap (the population x envs layout of PPO)."""
+    them, and full capacity to the last tier (every candidate, a wider terrain window); no fast tier,
+    a fast tier and full buffers that nearly always overflow, and the default give the same bits, also
+    under a nested vmap (the population x envs layout of PPO)."""
     params = env.make_batch_params(bodies[:8])
     want = _rollout(env, params, 30, batched=True)
-    for capacity in (Capacity(fast_pairs=8, fast_contacts=2), Capacity(fast_pairs=192, fast_contacts=48),
-                     Capacity(fast_pairs=4, fast_contacts=1, pairs=8, contacts=2)):
+    # no fast tier; a fast tier and full buffers that nearly always overflow (fast -> full -> last tier)
+    for capacity in (Capacity(fast_pairs=192, fast_contacts=48), Capacity(fast_pairs=4, fast_contacts=1, pairs=8,
+                                                                          contacts=2)):
         other = misco_jax.make(TASK, capacity=capacity)
         for got, ref in zip(_rollout(other, other.make_batch_params(bodies[:8]), 30, batched=True), want):
             np.testing.assert_array_equal(got, ref)

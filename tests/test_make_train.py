@@ -6,7 +6,7 @@ import pytest
 
 import misco_jax
 from misco_jax.rl.config import PPOConfig
-from misco_jax.rl.ppo import make_train, train
+from misco_jax.rl.ppo import make_train
 
 WALKER_BODY = [[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]]
 BODIES = [WALKER_BODY, [[3, 3, 3], [3, 0, 3]]]
@@ -29,24 +29,6 @@ def _params_diff(a, b):
 @pytest.fixture(scope="module")
 def walker():
     return misco_jax.make("Walker-v0")
-
-
-def test_pure_train_equals_the_host_loop_and_reports_progress(walker):
-    config = PPOConfig(num_envs=2, num_steps=16, num_minibatches=2, update_epochs=2, num_updates=5,
-                       eval_interval=2, block_updates=2)
-    keys = jax.random.split(jax.random.PRNGKey(7), len(BODIES))
-    calls = []
-    fn = jax.jit(make_train(walker, config, progress=lambda i, n: calls.append((int(i), int(n)))))
-    out = fn(keys, walker.make_batch_params(BODIES))
-    jax.block_until_ready(out)
-    controllers, fitness, metrics = train(keys, walker, BODIES, config)
-    assert _params_diff(out["controllers"], controllers) == 0.0  # the same blocks, bit for bit
-    np.testing.assert_array_equal(np.asarray(out["fitness"]), fitness)
-    for k in ("policy_loss", "value_loss", "train_return", "learning_rate"):
-        np.testing.assert_array_equal(np.asarray(out[k]), metrics[k])
-    np.testing.assert_array_equal(np.asarray(out["eval_return"]), metrics["eval_return"])
-    assert np.asarray(out["eval_updates"]).tolist() == metrics["eval_updates"].tolist() == [0, 2, 4]
-    assert calls == [(0, 1), (1, 2), (2, 2)]  # after each block, as config.blocks() schedules them
 
 
 def test_vmap_over_seeds_equals_separate_calls_with_x64_off(walker, x64_off):
@@ -84,7 +66,7 @@ import sys
 import jax, jax.numpy as jnp, numpy as np
 import misco_jax
 from misco_jax.rl.config import PPOConfig
-from misco_jax.rl.ppo import make_train, train
+from misco_jax.rl.ppo import make_train
 from misco_jax.sharding import body_mesh
 
 if os.environ.get("MISCO_JAX_CACHE"):  # the suite's persistent cache
@@ -102,7 +84,7 @@ calls = []
 mesh = body_mesh()
 split = jax.jit(make_train(env, config, mesh=mesh, progress=lambda i, n: calls.append((int(i), int(n)))))
 a = split(keys, params)  # 3 members padded to 4: 2 per device
-b = jax.jit(make_train(env, config))(keys, params)  # the same 3 on one device
+b_controllers, b_fitness, b = train(keys, env, params, config)  # the host loop, the same 3 on one device
 assert a["fitness"].shape == (3,) and calls == [(0, 1), (1, 2), (2, 2)], (a["fitness"].shape, calls)
 assert a["learner"].env_state.sim.pos.dtype == jnp.float64 and a["learner"].obs_rms.mean.dtype == jnp.float64
 assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(a["learner"].params))
@@ -111,30 +93,35 @@ def diff(x, y):
     return max(float(np.max(np.abs(np.asarray(u, np.float64) - np.asarray(v, np.float64))))
                for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
 
-member = lambda out, m: jax.tree.map(lambda x: x[m], out["controllers"].params)
+member = lambda params, m: jax.tree.map(lambda x: x[m], params)
 first = lambda out: np.stack([np.asarray(out[k])[:, 0] for k in ("policy_loss", "value_loss", "entropy")])
 np.testing.assert_allclose(first(a), first(b), rtol=1e-5, atol=1e-6)
-worst = max(diff(member(a, m), member(b, m)) for m in range(3))
+worst = max(diff(member(a["controllers"].params, m), member(b_controllers.params, m)) for m in range(3))
 print("spread", worst)
 assert worst <= spread, worst
 # negative control: another member's result is far outside that spread
-other = diff(member(a, 0), member(b, 2))
+other = diff(member(a["controllers"].params, 0), member(b_controllers.params, 2))
 print("other member", other)
 assert other > 10 * spread
-# the host loop over the same sharded programs gives the same bits
-c, f, _ = train(keys, env, params, config, mesh=mesh)
+# the host loop over the same sharded programs gives the same bits: controllers, fitness and curves
+c, f, m = train(keys, env, params, config, mesh=mesh)
 assert diff(c, a["controllers"]) == 0.0 and np.array_equal(f, np.asarray(a["fitness"]))
+for k in ("policy_loss", "value_loss", "train_return", "learning_rate", "eval_return"):
+    np.testing.assert_array_equal(np.asarray(a[k]), m[k])
+assert np.asarray(a["eval_updates"]).tolist() == m["eval_updates"].tolist() == [0, 2, 4]
 print("OK")
 """
 # A member trained on 2 host devices (2 per device, one a padding copy) against the same 3 members on
-# one device, 5 updates of these small settings: parameters differed by at most 1.07e-3 (float32
-# rounding of differently vectorised maths, amplified by training; measured on the 2-core AMD EPYC),
-# another member's by 0.93. The test allows 3x the measured spread.
+# one device (where the host loop gives make_train's bits), 5 updates of these small settings:
+# parameters differed by at most 1.07e-3 (float32 rounding of differently vectorised maths, amplified
+# by training; measured on the 2-core AMD EPYC), another member's by 0.93. The test allows 3x the
+# measured spread.
 MESH_SPREAD = 3.3e-3
 
 
 def test_population_split_over_two_host_devices(cli_env):
-    """make_train(mesh=...) over 2 host devices, with x64 off in a fresh process, against one device."""
+    """make_train(mesh=...) over 2 host devices, with x64 off in a fresh process, against the host loop on
+    one device (within the spread) and on the same mesh (bit for bit, with progress after each block)."""
     import os
     import subprocess
     import sys
