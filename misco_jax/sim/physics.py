@@ -1,6 +1,8 @@
 """EvoGym 2.0.0's mass-spring step (contact, RK4, clamps, instability) as pure, vmappable JAX functions."""
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 from jax import custom_batching
@@ -296,6 +298,19 @@ def exhaustive_window(capacity: Capacity) -> int:
 LAST_TIER_ENVS = 8  # envs per pass of the last contact tier (its buffers are ~5 MB per env)
 
 
+_narrow_phase_jit = jax.jit(_narrow_phase, static_argnames=("n_dd", "win", "cr", "pairs", "contacts"))
+
+
+def _batched_narrow_phase(candidates, ids, corners, cells, sides, vel, *, n_dd: int, win: int, cr: int, pairs: int,
+                          contacts: int):
+    """`_narrow_phase` over a leading batch axis. The per-env function is jitted with its sizes static,
+    so JAX traces it once per set of sizes, whatever the batch, and reuses that jaxpr at every other
+    call site (each tier, each trace of the custom vmap rule, each program's steps): tracing the narrow
+    phase was most of the time of tracing a step. XLA inlines the call: the same compiled program."""
+    kw = dict(n_dd=n_dd, win=win, cr=cr, pairs=pairs, contacts=contacts)
+    return jax.vmap(lambda *a: _narrow_phase_jit(*a, **kw)[:2])(candidates, ids, corners, cells, sides, vel)
+
+
 def _tiered_narrow_phase(static: dict, fast: tuple, full: tuple, last_win: int):
     """The narrow phase over a leading batch axis, in up to three tiers, each run only when some env of
     the batch needs it: every env at the `fast` buffer sizes; if some env overflowed them (or a cell
@@ -314,8 +329,8 @@ def _tiered_narrow_phase(static: dict, fast: tuple, full: tuple, last_win: int):
     def run(dd_mask, ds_mask, sid, window_spill, lo, hi, surf, occ, t_lo, t_hi, cell_corners, all_cells,
             all_sides, fd_vel):
         def narrow(candidates, ids, window, pairs, contacts, corners, cells, sides, vel):
-            kw = dict(static, win=window, pairs=pairs, contacts=contacts)
-            return jax.vmap(lambda *a: _narrow_phase(*a, **kw)[:2])(candidates, ids, corners, cells, sides, vel)
+            return _batched_narrow_phase(candidates, ids, corners, cells, sides, vel, n_dd=static["n_dd"],
+                                         win=window, cr=static["cr"], pairs=pairs, contacts=contacts)
 
         candidates = jnp.concatenate([dd_mask, ds_mask], axis=1)
         per_env = (cell_corners, all_cells, all_sides, fd_vel)
@@ -532,7 +547,11 @@ def env_substeps(state: SimState, action, body: SimBody, terrain: Terrain, layou
         st = jax.tree.map(lambda old, nw: jnp.where(keep, old, nw), st, new)
         return (st, aborted | unstable, overflow | (ovf & ~aborted)), None
 
-    init = (state, jnp.array(False), jnp.array(False))
+    # The flags start False but depend on the state, so under vmap they carry its batch axis from the
+    # start: from a constant False, vmap's scan rule would batch the substep twice to find the carry's
+    # fixed point (the flags become batched after one substep), doubling the time to trace a step.
+    false = jnp.isnan(state.pos[0, 0]) & False
+    init = (state, false, false)
     (final, aborted, overflow), _ = jax.lax.scan(body_fn, init, None, length=SUBSTEPS)
     final = jax.tree.map(lambda old, nw: jnp.where(aborted, old, nw), state, final)
     return final, aborted, overflow
