@@ -66,7 +66,7 @@ import sys
 import jax, jax.numpy as jnp, numpy as np
 import misco_jax
 from misco_jax.rl.config import PPOConfig
-from misco_jax.rl.ppo import make_train
+from misco_jax.rl.ppo import make_train, train
 from misco_jax.sharding import body_mesh
 
 if os.environ.get("MISCO_JAX_CACHE"):  # the suite's persistent cache
