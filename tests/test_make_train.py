@@ -84,7 +84,7 @@ calls = []
 mesh = body_mesh()
 split = jax.jit(make_train(env, config, mesh=mesh, progress=lambda i, n: calls.append((int(i), int(n)))))
 a = split(keys, params)  # 3 members padded to 4: 2 per device
-b_controllers, b_fitness, b = train(keys, env, params, config)  # the host loop, the same 3 on one device
+b_controllers, _, b = train(keys, env, params, config)  # the host loop, the same 3 on one device
 assert a["fitness"].shape == (3,) and calls == [(0, 1), (1, 2), (2, 2)], (a["fitness"].shape, calls)
 assert a["learner"].env_state.sim.pos.dtype == jnp.float64 and a["learner"].obs_rms.mean.dtype == jnp.float64
 assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(a["learner"].params))

@@ -9,10 +9,11 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
-def _sweep(out, algos, devices, cli_env, extra=()):
-    """A tiny sweep on Walker-v0, seed 0, split over `devices` host devices."""
-    env = dict(cli_env)  # the count the command line makes on a 2-core CPU (one per core), on any machine
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={devices}").strip()
+def _sweep(out, algos, cli_env, extra=()):
+    """A tiny sweep on Walker-v0, seed 0, split over 2 host devices: the count the command line makes on
+    a 2-core CPU (one per core), on any machine."""
+    env = dict(cli_env)
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
     args = [sys.executable, "-m", "experiments.sweep", "--algos", ",".join(algos), "--groups", "Walker-v0",
             "--seeds", "0", "--preset", "tiny", "--out", str(out), "--no-progress", *extra]
     proc = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
@@ -32,7 +33,7 @@ def sweep(tmp_path_factory, cli_env):
     depend on the split beyond float32 rounding is tests/test_make_train.py's business."""
     from misco_jax.algorithms.registry import ALGORITHMS
     out = tmp_path_factory.mktemp("sweep") / "all"
-    log = _sweep(out, ALGORITHMS, 2, cli_env)
+    log = _sweep(out, ALGORITHMS, cli_env)
     assert f"{len(ALGORITHMS)} runs on 2 device(s)" in log
     return out
 
@@ -41,7 +42,7 @@ def test_sweep_resume_of_a_finished_sweep_changes_nothing(sweep, cli_env):
     from misco_jax.algorithms.registry import ALGORITHMS
     runs = [f"{algo}-Walker-v0-seed0" for algo in ALGORITHMS]
     before = {n: (sweep / n / "evaluations.jsonl").read_bytes() for n in runs}
-    log = _sweep(sweep, ALGORITHMS, 2, cli_env, extra=("--resume",))
+    log = _sweep(sweep, ALGORITHMS, cli_env, extra=("--resume",))
     assert "sweep done" in log and "generation" not in log
     assert {n: (sweep / n / "evaluations.jsonl").read_bytes() for n in runs} == before
 
