@@ -2,47 +2,15 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import functools
-import json
-import os
 import sys
 import time
 
-import misco_jax
-import jax
-import numpy as np
-
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
-from misco_jax.algorithms.misco import ALGOS as MISCO_ALGOS
 from misco_jax.algorithms.misco import GROUPS
-from misco_jax.envs.tasks import TASKS
-from misco_jax.io import atomic_write_bytes, atomic_write_json
-from misco_jax.rl.config import PPOConfig
-from misco_jax.rl.controller import LoadedController, actor_action, load_controller, save_controller
+from misco_jax.runs import (PRESET_TASKS, PRESETS, Run, RunError, build_config, default_out, print_summary)
+from misco_jax.runtime import configure_command_line
 from misco_jax.sharding import population_mesh
-
-PRESETS = {
-    "paper": dict(pop_size=25, generations=40, ppo=PPOConfig()),
-    "smoke": dict(pop_size=6, generations=4, ppo=PPOConfig(num_updates=10)),
-    "tiny": dict(pop_size=3, generations=2, vae_updates_low=2, vae_updates_high=4, max_draws=30,
-                 ppo=PPOConfig(num_envs=2, num_steps=16, num_minibatches=2, update_epochs=1, num_updates=2,
-                               eval_interval=1000)),
-}
-PRESET_TASKS = {"paper": "g1", "smoke": "Walker-v0", "tiny": "g1"}  # --tasks when not given
-FORMAT = 1  # run-directory layout version, checked on --resume
-
-
-def parse_tasks(text: str) -> tuple[str, ...]:
-    if text in GROUPS:
-        return GROUPS[text]
-    tasks = tuple(t.strip() for t in text.split(",") if t.strip())
-    bad = [t for t in tasks if t not in TASKS]
-    if bad or not tasks:
-        raise ValueError(f"unknown task(s) {bad or text!r}; use a group ({', '.join(GROUPS)}) or tasks from: "
-                         + ", ".join(sorted(TASKS)))
-    return tasks
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -66,279 +34,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _positive_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be 1 or more, got {value}")
-    return value
-
-
-def preset_fields(algo: str, preset: str, generations=None) -> dict:
-    """The preset's settings for one algorithm: the common ones, then the algorithm's own overrides."""
-    fields = dict(PRESETS[preset])
-    if algo not in MISCO_ALGOS:
-        import importlib
-        fields.update(getattr(importlib.import_module(registry.BASELINES[algo]), "PRESET_OVERRIDES", {}).get(preset, {}))
-    if generations is not None:
-        fields["generations"] = generations
-    return fields
-
-
-def build_config(algo: str, tasks: str, preset: str, generations=None, **flags):
-    """The algorithm's config; flags it has no field for (MISCO's --selection for GA, say) are ignored."""
-    return registry.make_config(algo, tasks=parse_tasks(tasks), **preset_fields(algo, preset, generations), **flags)
-
-
 def make_config(args):
     return build_config(args.algo, args.tasks, args.preset, args.generations, selection=args.selection,
                         nca_update=args.nca_update, attention_mask=args.attention_mask)
 
 
-def config_record(config, preset: str, seed: int) -> dict:
-    rec = json.loads(json.dumps(dataclasses.asdict(config), default=lambda o: o.tolist() if hasattr(o, "tolist")
-                                else str(o)))
-    return {"format": FORMAT, "preset": preset, "seed": seed, "config": rec}
-
-
-def default_out(algo: str, tasks: str, config, seed: int) -> str:
-    name = tasks if tasks in GROUPS else "-".join(t.split("-")[0].lower() for t in config.tasks)
-    return os.path.join("runs", f"{algo}-{name}-seed{seed}")
-
-
-def configure_process() -> None:
-    """The command lines' JAX options (misco_jax.configure): the persistent compilation cache
-    (MISCO_JAX_CACHE), one XLA host device per CPU core (PPO populations are split over them, so one
-    process uses every core; XLA_FLAGS set by the user wins), float64 for their own host code, and
-    XLA-CPU's YNNPACK fusions off."""
-    from misco_jax.runtime import available_cores
-    cache = os.environ.get("MISCO_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "misco_jax", "jax"))
-    misco_jax.configure(compilation_cache=cache, min_compile_secs=1.0, host_devices=available_cores(), x64=True)
-
-
-# ------------------------------------------------------------------------------------------- run directory
-class RunDir:
-    def __init__(self, path: str):
-        self.path = path
-        self.ckpt = os.path.join(path, "checkpoints")
-
-    def file(self, *parts) -> str:
-        return os.path.join(self.path, *parts)
-
-    def manager(self):
-        import orbax.checkpoint as ocp
-        return ocp.CheckpointManager(os.path.abspath(self.ckpt), options=ocp.CheckpointManagerOptions(max_to_keep=2))
-
-    def save_state(self, state) -> None:
-        import orbax.checkpoint as ocp
-        mgr = self.manager()
-        mgr.save(int(state.generation), args=ocp.args.StandardSave(state), force=True)
-        mgr.wait_until_finished()
-        mgr.close()
-
-    def load_state(self, template):
-        import orbax.checkpoint as ocp
-        mgr = self.manager()
-        step_ = mgr.latest_step()
-        if step_ is None:
-            raise RuntimeError(f"{self.ckpt}: no checkpoint to resume from")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
-        try:
-            state = mgr.restore(step_, args=ocp.args.StandardRestore(abstract))
-        except Exception as e:  # orbax raises many types for truncated or foreign files
-            raise RuntimeError(f"{self.ckpt}/{step_}: checkpoint is corrupt or from an incompatible run "
-                               f"({type(e).__name__}: {str(e)[:300]}); nothing was changed") from None
-        finally:
-            mgr.close()
-        if int(state.generation) != step_:
-            raise RuntimeError(f"{self.ckpt}/{step_}: checkpoint holds generation {int(state.generation)}")
-        return state
-
-    def read_evaluations(self, before_generation: int) -> list[dict]:
-        rows = []
-        path = self.file("evaluations.jsonl")
-        if os.path.exists(path):
-            with open(path) as fh:
-                for line in fh:
-                    try:
-                        row = json.loads(line)
-                    except ValueError:
-                        continue  # a line cut by a kill; its generation is redone
-                    if row.get("generation", 1 << 30) < before_generation:
-                        rows.append(row)
-        return rows
-
-    def write_evaluations(self, rows: list[dict]) -> None:
-        atomic_write_bytes(self.file("evaluations.jsonl"), "".join(json.dumps(r) + "\n" for r in rows).encode())
-
-
-def write_pool(run: RunDir, state, tasks) -> None:
-    import io
-    pool = state.pool
-    buf = io.BytesIO()
-    np.savez(buf, tasks=np.asarray(tasks), bodies=np.asarray(pool.bodies), fitness=np.asarray(pool.fitness),
-             generation=np.asarray(pool.generation), count=np.asarray(pool.count))
-    atomic_write_bytes(run.file("pool.npz"), buf.getvalue())
-
-
-# ------------------------------------------------------------------------------------------- artefacts
-@functools.cache
-def _episode_program(task: str):
-    """One compiled deterministic episode of a padded actor in `task`: every step's positions and flags.
-
-    Shared by every body and controller of the task (they are data), so one compile per task."""
-    env = misco_jax.make(task)
-
-    def episode(key, params, actor):
-        obs, state = env.reset(key, params)
-
-        def step(carry, _):
-            obs, state = carry
-            obs, state, reward, terminated, _ = env.step_no_reset(state, actor_action(actor, obs), params)
-            return (obs, state), (state.sim.pos, reward, terminated)
-
-        _, (pos, reward, terminated) = jax.lax.scan(step, (obs, state), None, length=env.max_steps)
-        return state.sim.pos, pos, reward, terminated
-
-    return env, jax.jit(episode)
-
-
-def rollout_frames(task: str, controller: LoadedController, every: int = 4):
-    """A deterministic episode of the controller in misco-jax: positions every `every` steps, up to the
-    termination (one compiled scan; the in-graph float32 actor may round differently from the numpy one,
-    which matters to a picture no more than to EvoGym's own renderer)."""
-    env, episode = _episode_program(task)
-    params = env.make_params(controller.body)
-    actor = controller.padded_actor(env.obs_mask(params), env.action_size)
-    start, pos, reward, terminated = jax.device_get(episode(jax.random.PRNGKey(2), params, actor))
-    ended = np.flatnonzero(terminated)
-    length = int(ended[0]) + 1 if ended.size else env.max_steps
-    keep = [t for t in range(length) if t % every == every - 1 or t == length - 1]
-    frames = np.concatenate([np.asarray(start)[None], np.asarray(pos)[keep]])
-    cells = np.asarray(params.body.cell_points)  # robot cells first, movable objects after the capacity
-    robot_cells = cells[:int(np.count_nonzero(controller.body))]
-    t_polys = np.asarray(env.terrain.points[0])[np.asarray(env.terrain.cell_points)]
-    return frames, robot_cells, cells[env.capacity.cells:], t_polys, float(np.sum(reward[:length]))
-
-
-def write_artefacts(run: RunDir, config, rows: list[dict]) -> list[dict]:
-    from misco_jax import metrics, viz
-    summary = []
-    curves_best, curves_cfta, kdes = {}, {}, {}
-    for task in config.tasks:
-        task_rows = [r for r in rows if r["task"] == task]
-        if not task_rows:
-            continue
-        fitness = np.asarray([r["fitness"] for r in task_rows])
-        best_i = int(np.argmax(fitness))
-        best_body = np.asarray(task_rows[best_i]["body"])
-        viz.save_body_png(best_body, run.file("best", f"{task}.png"), title=f"{task}: {fitness[best_i]:.3f}")
-        ctrl_path = run.file("best", f"{task}.npz")
-        if os.path.exists(ctrl_path):
-            ctrl = load_controller(ctrl_path)
-            frames, robot_cells, other_cells, t_polys, _ = rollout_frames(task, ctrl)
-            viz.save_rollout_gif(frames, ctrl.body, robot_cells, other_cells, t_polys, run.file("best", f"{task}.gif"),
-                                 title=task)
-        n = np.arange(1, len(fitness) + 1)
-        curves_best[task] = (n, metrics.best_so_far(fitness))
-        curves_cfta[task] = (n, metrics.cfta(fitness))
-        kdes[task] = metrics.fitness_kde(fitness)
-        summary.append({"task": task, "evaluations": len(fitness), "best": float(fitness[best_i]),
-                        "mean": float(np.mean(fitness)), "best_body": best_body.tolist()})
-    viz.plot_curves(curves_best, run.file("plots", "best_fitness.png"), "best fitness", title=config.algo)
-    viz.plot_curves(curves_cfta, run.file("plots", "cfta.png"), "CFTA (mean fitness so far)", title=config.algo)
-    viz.plot_curves(kdes, run.file("plots", "kde.png"), "density", xlabel="fitness", title=config.algo)
-    return summary
-
-
-def print_summary(summary: list[dict], seconds: float) -> None:
-    print("\n| task | evaluations | best fitness | mean fitness (CFTA) | best body |", file=sys.stderr)
-    print("| --- | --- | --- | --- | --- |", file=sys.stderr)
-    for s in summary:
-        body = "/".join("".join(str(v) for v in row) for row in s["best_body"])
-        print(f"| {s['task']} | {s['evaluations']} | {s['best']:.4f} | {s['mean']:.4f} | {body} |", file=sys.stderr)
-    print(f"({seconds:.0f} s)", file=sys.stderr)
-
-
-# ------------------------------------------------------------------------------------------- one run
-class RunError(RuntimeError):
-    """A run directory that cannot be started or resumed as asked; the message says why."""
-
-
-class Run:
-    """One run's bookkeeping (checkpoints, evaluations, pool, artefacts), shared by run and sweep.
-
-    write=False (the other processes of a multi-host sweep): only the checkpoint, which orbax saves
-    collectively, is touched; process 0 writes everything else."""
-
-    def __init__(self, out: str, config, preset: str, seed: int, resume: bool, write: bool = True):
-        self.dir, self.config, self.seed, self.write = RunDir(out), config, seed, write
-        self.algo = registry.make_algorithm(config)
-        self.record = config_record(config, preset, seed)
-        run = self.dir
-        if resume:
-            if not os.path.exists(run.file("config.json")):
-                raise RunError(f"--resume: {out} holds no run (no config.json)")
-            with open(run.file("config.json")) as fh:
-                saved = json.load(fh)
-            if saved != self.record:
-                diff = sorted(k for k in set(saved.get("config", {})) | set(self.record["config"])
-                              if saved.get("config", {}).get(k) != self.record["config"].get(k))
-                extra = [k for k in ("format", "preset", "seed") if saved.get(k) != self.record.get(k)]
-                raise RunError(f"--resume: {out} was started with different settings ({', '.join(extra + diff)}); "
-                               "pass the same flags, or choose another --out")
-            template = self.algo.init(jax.random.PRNGKey(seed))
-            ckpt = os.path.isdir(run.ckpt) and os.listdir(run.ckpt)
-            self.state = run.load_state(template) if ckpt else template
-        else:
-            if os.path.exists(run.file("config.json")):
-                raise RunError(f"{out} already holds a run; use --resume to continue it or choose another --out")
-            if write:
-                os.makedirs(out, exist_ok=True)
-                atomic_write_json(run.file("config.json"), self.record)
-            self.state = self.algo.init(jax.random.PRNGKey(seed))
-        self.rows = run.read_evaluations(int(self.state.generation))
-        if write:
-            run.write_evaluations(self.rows)
-
-    @property
-    def done(self) -> bool:
-        return self.algo.done(self.state)
-
-    def evaluations(self) -> int:
-        return sum(self.algo.evaluations(self.state).values())
-
-    def record_generation(self, state, report) -> str:
-        """Log one generation's results, then checkpoint; returns a one-line progress message."""
-        gen, run = report["generation"], self.dir
-        for task, rep in report["tasks"].items():
-            previous = [r["fitness"] for r in self.rows if r["task"] == task]
-            per_body = rep.get("seconds", 0.0) / max(len(rep["bodies"]), 1)
-            for body, fit in zip(rep["bodies"], rep["fitness"]):
-                self.rows.append({"task": task, "generation": gen, "body": np.asarray(body).tolist(),
-                                  "fitness": float(fit), "seconds": per_body})
-            if self.write and rep.get("best_controller") is not None and (
-                    not previous or max(rep["fitness"]) > max(previous)):
-                save_controller(run.file("best", f"{task}.npz"), rep["best_controller"])
-            if rep.get("contact_overflow"):
-                print(f"warning: {self.algo.config.algo} {task} generation {gen}: {rep['contact_overflow']} bodies "
-                      "overflowed a contact buffer during training", file=sys.stderr)
-        if self.write:
-            run.write_evaluations(self.rows)
-            write_pool(run, state, self.config.tasks)
-        run.save_state(state)
-        self.state = state
-        best = {t: max((r["fitness"] for r in self.rows if r["task"] == t), default=float("nan"))
-                for t in self.config.tasks}
-        model = f"; model {report['model_updates']} updates, loss {report['model_loss']:.1f}" \
-            if "model_updates" in report else ""
-        return f"{self.config.algo} generation {gen}: best " + ", ".join(f"{t} {v:.3f}" for t, v in best.items()) \
-            + model
-
-    def finish(self) -> list[dict]:
-        return write_artefacts(self.dir, self.config, self.rows)
-
-
-# ------------------------------------------------------------------------------------------- main
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -349,7 +49,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         parser.error(str(e))
     out = args.out or default_out(args.algo, args.tasks, config, args.seed)
-    configure_process()
+    configure_command_line()
     try:
         run = Run(out, config, args.preset, args.seed, args.resume)
     except RunError as e:

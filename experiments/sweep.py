@@ -20,11 +20,11 @@ import time
 import misco_jax  # noqa: F401
 import jax
 
-from experiments.run import (PRESETS, Run, RunError, build_config, configure_process,
-                             print_summary)
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.misco import GROUPS
+from misco_jax.runs import PRESETS, Run, RunError, build_config, print_summary
+from misco_jax.runtime import configure_command_line
 from misco_jax.sharding import population_mesh
 
 
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
     if len(set(args.seeds)) != len(args.seeds):
         parser.error(f"seeds repeat: {args.seeds}")
     primary = jax.process_index() == 0
-    configure_process()
+    configure_command_line()
     runs = []
     try:
         for algo, group, seed, name in run_names(algos, groups, args.seeds):

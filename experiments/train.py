@@ -11,12 +11,12 @@ import misco_jax
 import jax
 import numpy as np
 
-from experiments.run import configure_process
 from misco_jax.envs.tasks import TASKS
 from misco_jax.io import atomic_write_json
 from misco_jax.rl.config import PROTOCOLS, PPOConfig, PPOHyperparams
 from misco_jax.rl.controller import LoadedController, closed_loop_returns, export_controller, save_controller
 from misco_jax.rl.ppo import train
+from misco_jax.runtime import configure_command_line
 from misco_jax.sim.body import as_body_grid
 from misco_jax.sharding import population_mesh
 from misco_jax.sim.scene import Capacity
@@ -130,5 +130,5 @@ def main(argv=None) -> list[dict]:
 
 
 if __name__ == "__main__":
-    configure_process()  # before any JAX computation: the cache, one host device per core, float64 host code
+    configure_command_line()  # before any JAX computation: the cache, one host device per core, float64 host code
     main()

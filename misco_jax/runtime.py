@@ -63,3 +63,12 @@ def configure(*, compilation_cache: str | None = None, min_compile_secs: float =
         import jax
         jax.config.update("jax_compilation_cache_dir", compilation_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_secs))
+
+
+def configure_command_line() -> None:
+    """What the command lines (`python -m experiments.run`, `.sweep`, `.train`) set first thing: the
+    persistent compilation cache (MISCO_JAX_CACHE, default ~/.cache/misco_jax/jax), one XLA host device
+    per CPU core this process may use (PPO populations are split over them, so one process uses every
+    core; XLA_FLAGS set by the user wins), float64 for their own host code, and YNNPACK fusions off."""
+    cache = os.environ.get("MISCO_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "misco_jax", "jax"))
+    configure(compilation_cache=cache, min_compile_secs=1.0, host_devices=available_cores(), x64=True)

@@ -173,7 +173,7 @@ def test_resume_reproduces_a_straight_run(tmp_path):
     # the two tasks' populations are independent searches
     assert not np.array_equal(bodies[0]["Walker-v0"], bodies[0]["Climber-v0"])
     # and through orbax, restoring into init(key) as the CLI does
-    from experiments.run import RunDir
+    from misco_jax.runs import RunDir
     run_dir = RunDir(str(tmp_path))
     run_dir.save_state(state1)
     restored = run_dir.load_state(fresh.init(key))
