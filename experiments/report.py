@@ -17,6 +17,7 @@ import numpy as np
 import misco_jax
 from misco_jax import metrics, viz
 from misco_jax.io import atomic_write_bytes
+from misco_jax.runs import FAILURE_POLICY, FORMAT
 
 # Row order and display names of the paper's tables (Fig. boxplot, Table MDS, Supp. Table ablation).
 MAIN_ALGOS = {"misco-a": "MISCO-A", "misco-b": "MISCO-B", "ga": "GA", "bo": "BO", "cppn-neat": "CPPN-NEAT",
@@ -24,7 +25,6 @@ MAIN_ALGOS = {"misco-a": "MISCO-A", "misco-b": "MISCO-B", "ga": "GA", "bo": "BO"
 ABLATIONS = {"-no-nca": "w/o NCA", "-attention": "w-ATT", "-no-condition": "w/o C", "-no-vae": "w/o VAE"}
 _ABLATION_RE = re.compile(r"^misco-([ab])(" + "|".join(map(re.escape, ABLATIONS)) + r")$")
 MISSING = "—"  # a combination with no runs
-FORMAT = 1  # the run-directory layout experiments.run writes
 
 
 class ReportError(Exception):
@@ -79,6 +79,8 @@ class Run:
     preset: str | None
     pop_size: int | None
     tasks: dict  # task -> TaskRun, in the order of the run's config
+    # task -> generation -> (evaluations, failed trainings, bodies the random-sampler fallback filled)
+    events: dict = dataclasses.field(default_factory=dict)
 
 
 def find_run_dirs(paths) -> list[str]:
@@ -117,20 +119,24 @@ def find_run_dirs(paths) -> list[str]:
 
 
 def _parse_row(line: str):
-    """(task, fitness, body, generation) of one evaluations.jsonl line, or None if it is unusable."""
+    """(task, fitness, body, generation, fallback) of one evaluations.jsonl line, or None if it is unusable.
+    fitness is None for a failed training (logged as fitness null, failed true)."""
     try:
         row = json.loads(line)
-        task, fit, gen = row["task"], float(row["fitness"]), row["generation"]
+        task, gen = row["task"], row["generation"]
+        fit = None if row.get("failed") is True and row["fitness"] is None else float(row["fitness"])
         body = np.asarray(row["body"])
+        fallback = int(row.get("fallback", 0))
     except (ValueError, KeyError, TypeError):
         return None
-    if not isinstance(task, str) or not math.isfinite(fit) or isinstance(gen, bool) or not isinstance(gen, int):
+    if not isinstance(task, str) or (fit is not None and not math.isfinite(fit)) or isinstance(gen, bool) \
+            or not isinstance(gen, int):
         return None
     if body.ndim != 2 or body.size == 0 or not np.issubdtype(body.dtype, np.integer):
         return None
     if body.min() < 0 or body.max() >= metrics.N_MATERIALS:
         return None
-    return task, fit, body.astype(np.int64), gen
+    return task, fit, body.astype(np.int64), gen, fallback
 
 
 def load_run(path: str, warn=None) -> Run:
@@ -154,7 +160,7 @@ def load_run(path: str, warn=None) -> Run:
     eval_path = os.path.join(path, "evaluations.jsonl")
     if not os.path.isfile(eval_path):
         raise ReportError(f"{path}: no evaluations.jsonl; the run has not finished a generation")
-    rows, bad = {}, []
+    rows, bad, events = {}, [], {}
     with open(eval_path) as fh:
         for i, line in enumerate(fh, 1):
             if not line.strip():
@@ -163,8 +169,11 @@ def load_run(path: str, warn=None) -> Run:
             if parsed is None:
                 bad.append(i)
                 continue
-            task, fit, body, gen = parsed
-            rows.setdefault(task, []).append((fit, body, gen))
+            task, fit, body, gen, fallback = parsed
+            n, failed, fb = events.setdefault(task, {}).get(gen, (0, 0, 0))
+            events[task][gen] = (n + 1, failed + (fit is None), max(fb, fallback))
+            if fit is not None:  # a failed training counts in `events`, never in the metrics
+                rows.setdefault(task, []).append((fit, body, gen))
     if bad:
         shown = ", ".join(map(str, bad[:5])) + (", ..." if len(bad) > 5 else "")
         warn(f"{eval_path}: skipped {len(bad)} line(s) that do not parse as an evaluation (line {shown}); "
@@ -185,7 +194,8 @@ def load_run(path: str, warn=None) -> Run:
     seed = record.get("seed")
     pop = config.get("pop_size")
     return Run(path=path, algo=config["algo"], seed=seed if isinstance(seed, int) else -1,
-               preset=record.get("preset"), pop_size=pop if isinstance(pop, int) and pop > 0 else None, tasks=tasks)
+               preset=record.get("preset"), pop_size=pop if isinstance(pop, int) and pop > 0 else None, tasks=tasks,
+               events=events)
 
 
 @dataclasses.dataclass
@@ -469,6 +479,31 @@ def acr_table(res: Results, algos) -> Table:
                  md_rows, header + ["average_rank"], csv_rows, notes)
 
 
+def failures_table(res: Results, algos) -> Table:
+    """Failed trainings and bodies filled by EvoGym's random sampler (the proposal fallback), summed over
+    seeds, per method, task and generation. Markdown lists the generations where either happened."""
+    header = ["method", "task", "generation", "evaluations", "failed", "fallback"]
+    csv_rows, md_rows = [], []
+    for a in algos:
+        for t in res.tasks:
+            per_gen = {}
+            for r in res.runs.get((a, t), []):
+                for g, (n, failed, fb) in r.events.get(t, {}).items():
+                    tot = per_gen.get(g, (0, 0, 0))
+                    per_gen[g] = (tot[0] + n, tot[1] + failed, tot[2] + fb)
+            for g in sorted(per_gen):
+                n, failed, fb = per_gen[g]
+                csv_rows.append([a, t, g, n, failed, fb])
+                if failed or fb:
+                    md_rows.append([display_name(a), t, str(g), str(n), str(failed), str(fb)])
+    total_failed = sum(r[4] for r in csv_rows)
+    total_fb = sum(r[5] for r in csv_rows)
+    notes = [f"Failed trainings: {total_failed}; bodies from the random-sampler fallback: {total_fb}, of "
+             f"{sum(r[3] for r in csv_rows)} evaluations. Policy: {FAILURE_POLICY}. The fallback fills a "
+             "generation when the model's draws hold too few new valid bodies; it changes CFTA and MDS."]
+    return Table("failures", "Failed trainings and proposal fallback", header, md_rows, header, csv_rows, notes)
+
+
 def ablation_table(res: Results) -> Table:
     algos = sorted([a for a in res.algos if a in ("misco-a", "misco-b") or is_ablation(a)], key=ablation_order)
     md_rows, csv_rows = [], []
@@ -577,7 +612,7 @@ def make_report(paths, out: str, band: str = "minmax", include_ablations: bool =
         say(path)
 
     tables = [best_fitness_table(res, main), average_fitness_table(res, main), mds_table(res, main),
-              acr_table(res, main), ablation_table(res)]
+              acr_table(res, main), ablation_table(res), failures_table(res, res.algos)]
     for tb in tables:
         write(f"{tb.name}.md", f"{tb.name}.md", tb.markdown().encode())
         write(f"{tb.name}.csv", f"{tb.name}.csv", tb.csv().encode())

@@ -33,6 +33,10 @@ PRESETS = {
 }
 PRESET_TASKS = {"paper": "g1", "smoke": "Walker-v0", "tiny": "g1"}  # --tasks when not given
 FORMAT = 1  # run-directory layout version, checked on --resume
+FAILURE_POLICY = ("a training that fails (a non-finite loss, controller parameter or return) is logged as fitness "
+                  "null with failed: true, kept in the pool as NaN, ranked below every real evaluation by every "
+                  "algorithm (never selected, an elite, a survivor or a GP point while a real one exists) and "
+                  "left out of every metric")
 
 
 def parse_tasks(text: str) -> tuple[str, ...]:
@@ -74,6 +78,11 @@ def default_out(algo: str, tasks: str, config, seed: int) -> str:
 
 
 # ------------------------------------------------------------------------------------------- run directory
+def real_fitness(rows) -> list[float]:
+    """The fitness of the rows that are real evaluations (a failed training logs fitness null)."""
+    return [float(r["fitness"]) for r in rows if r.get("fitness") is not None and np.isfinite(r["fitness"])]
+
+
 class RunDir:
     def __init__(self, path: str):
         self.path = path
@@ -183,7 +192,7 @@ def write_artefacts(run: RunDir, config, rows: list[dict]) -> list[dict]:
     summary = []
     curves_best, curves_cfta, kdes = {}, {}, {}
     for task in config.tasks:
-        task_rows = [r for r in rows if r["task"] == task]
+        task_rows = [r for r in rows if r["task"] == task and r.get("fitness") is not None]  # failures excluded
         if not task_rows:
             continue
         fitness = np.asarray([r["fitness"] for r in task_rows])
@@ -269,14 +278,22 @@ class Run:
         """Log one generation's results, then checkpoint; returns a one-line progress message."""
         gen, run = report["generation"], self.dir
         for task, rep in report["tasks"].items():
-            previous = [r["fitness"] for r in self.rows if r["task"] == task]
+            previous = real_fitness(r for r in self.rows if r["task"] == task)
             per_body = rep.get("seconds", 0.0) / max(len(rep["bodies"]), 1)
+            fallback = int(rep.get("from_random", 0))  # filled by EvoGym's random sampler: the proposal fell short
             for body, fit in zip(rep["bodies"], rep["fitness"]):
+                failed = not np.isfinite(fit)
                 self.rows.append({"task": task, "generation": gen, "body": np.asarray(body).tolist(),
-                                  "fitness": float(fit), "seconds": per_body})
-            if self.write and rep.get("best_controller") is not None and (
-                    not previous or max(rep["fitness"]) > max(previous)):
+                                  "fitness": None if failed else float(fit), "failed": failed, "seconds": per_body,
+                                  "fallback": fallback})
+            new = [float(f) for f in rep["fitness"] if np.isfinite(f)]
+            if self.write and rep.get("best_controller") is not None and new and (
+                    not previous or max(new) > max(previous)):
                 save_controller(run.file("best", f"{task}.npz"), rep["best_controller"])
+            n_failed = len(rep["fitness"]) - len(new)
+            if n_failed:
+                print(f"{self.algo.config.algo} {task} generation {gen}: {n_failed} trainings failed (a non-finite "
+                      "loss, parameter or return); they rank below every real evaluation", file=sys.stderr)
             if rep.get("contact_overflow"):
                 print(f"warning: {self.algo.config.algo} {task} generation {gen}: {rep['contact_overflow']} bodies "
                       "overflowed a contact buffer during training", file=sys.stderr)
@@ -285,7 +302,7 @@ class Run:
             write_pool(run, state, self.config.tasks)
         run.save_state(state)
         self.state = state
-        best = {t: max((r["fitness"] for r in self.rows if r["task"] == t), default=float("nan"))
+        best = {t: max(real_fitness(r for r in self.rows if r["task"] == t), default=float("nan"))
                 for t in self.config.tasks}
         model = f"; model {report['model_updates']} updates, loss {report['model_loss']:.1f}" \
             if "model_updates" in report else ""

@@ -165,9 +165,25 @@ def pool_hashes(pool, task: int) -> set:
 class Evaluation:
     """Fitness of n bodies of one task, and a way to export any one's controller."""
 
-    fitness: np.ndarray  # (n,)
+    fitness: np.ndarray  # (n,) NaN where the training failed
     contact_overflow: np.ndarray  # (n,) bool
     export: Callable[[int], dict]  # i -> the npz arrays of body i's controller (rl.controller layout)
+    failed: np.ndarray | None = None  # (n,) bool; None: wherever the fitness is not finite
+
+
+def failed_members(fitness, controllers, metrics) -> np.ndarray:
+    """(n,) which members' training failed: a non-finite return (fitness), controller parameter or loss.
+    Such a member's fitness is NaN, and it ranks below every real evaluation (pool.real_entries)."""
+    bad = ~np.isfinite(np.asarray(fitness, np.float64))
+    for leaf in jax.tree.leaves(controllers):
+        leaf = np.asarray(leaf)
+        if leaf.dtype.kind == "f":
+            bad |= ~np.isfinite(leaf.reshape(len(bad), -1)).all(axis=1)
+    for name in ("policy_loss", "value_loss"):
+        if name in metrics:  # one value per update run
+            curve = np.asarray(metrics[name], np.float64).reshape(len(bad), -1)
+            bad |= ~np.isfinite(curve).all(axis=1)
+    return bad
 
 
 def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *, mesh=None,
@@ -188,7 +204,8 @@ def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *
     env_params = env.make_batch_params(list(bodies))
     keys = jnp.stack([jax.random.PRNGKey(ppo_seed)] * n)
     controllers, fitness, metrics = ppo_train(keys, env, env_params, ppo, progress=progress, mesh=mesh)
-    fitness = np.asarray(fitness, np.float64)
+    failed = failed_members(fitness, controllers, metrics)
+    fitness = np.where(failed, np.nan, np.asarray(fitness, np.float64))
     overflow = np.asarray(metrics["contact_overflow"]) > 0
 
     def export(i: int) -> dict:
@@ -196,7 +213,7 @@ def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *
         return export_controller(env, member, jax.tree.map(lambda x: np.asarray(x)[i], controllers), bodies[i],
                                  obs_clip=ppo.hyper.obs_clip, obs_eps=ppo.hyper.norm_eps)
 
-    return Evaluation(fitness, overflow, export)
+    return Evaluation(fitness, overflow, export, failed)
 
 
 def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None):
@@ -206,8 +223,9 @@ def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None):
     population (the runs must share the PPO settings), trained over the mesh's devices if one is given;
     then every run is told its fitness. Returns a list of
     (new state, report), report['tasks'][task] holding bodies, fitness, seconds (the task's training time,
-    shared out per body), best_controller (export of the run's fittest new body, or None), contact_overflow
-    and the proposal's stats."""
+    shared out per body), failed (which trainings failed: their fitness is NaN, and every algorithm ranks
+    them below every real evaluation), best_controller (export of the run's fittest real new body, or
+    None), contact_overflow and the proposal's stats."""
     if not members:
         return []
     ppo, seed = members[0][0].config.ppo, members[0][0].config.ppo_seed
@@ -241,14 +259,16 @@ def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None):
         where = wheres[task]
         ev, seconds = evaluated[task]
         per_member: dict[int, list[tuple[int, int]]] = {}
+        failed = ~np.isfinite(ev.fitness) if ev.failed is None else np.asarray(ev.failed, bool)
         for j, (m, i) in enumerate(where):
-            fitness[m][task][i] = ev.fitness[j]
+            fitness[m][task][i] = np.nan if failed[j] else ev.fitness[j]
             per_member.setdefault(m, []).append((i, j))
         for m, (_, props, _) in enumerate(asked):
             if task not in props:
                 continue
             trained = per_member.get(m, [])
-            best = max(trained, key=lambda ij: ev.fitness[ij[1]], default=None)
+            real = [ij for ij in trained if not failed[ij[1]]]
+            best = max(real, key=lambda ij: ev.fitness[ij[1]], default=None)
             extras[m][task] = {
                 "seconds": seconds * len(trained) / max(len(where), 1),
                 "best_controller": ev.export(best[1]) if best is not None else None,
@@ -256,10 +276,12 @@ def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None):
             }
     out = []
     for m, ((algo, _), (state, props, generation)) in enumerate(zip(members, asked)):
-        fit = {t: np.nan_to_num(f, nan=0.0, neginf=0.0, posinf=0.0) for t, f in fitness[m].items()}
+        # a failed training stays NaN: every algorithm ranks it below every real evaluation
+        fit = {t: np.where(np.isfinite(f), f, np.nan) for t, f in fitness[m].items()}
         state, info = algo.tell(state, props, fit)
         report = {"generation": generation, **info, "tasks": {}}
         for task, p in props.items():
-            report["tasks"][task] = {"bodies": p.bodies, "fitness": fit[task], **p.stats, **extras[m][task]}
+            report["tasks"][task] = {"bodies": p.bodies, "fitness": fit[task], "failed": ~np.isfinite(fit[task]),
+                                     **p.stats, **extras[m][task]}
         out.append((state, report))
     return out

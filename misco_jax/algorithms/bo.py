@@ -54,7 +54,7 @@ from flax import struct
 
 from misco_jax.algorithms import base
 from misco_jax.algorithms.base import LoopConfig, Proposal, numpy_rng
-from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool
+from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, real_entries
 from misco_jax.models import gp
 
 GRID = (5, 5)
@@ -235,8 +235,9 @@ class BOPrograms:
         n_chunks = -(-n_cand // chunk)
 
         def data(bodies, fitness, count):
-            mask = jnp.arange(cap) < count
-            y, _, _ = gp.standardize(-jnp.asarray(fitness, jnp.float64), mask)  # GPyOpt minimises cost
+            fitness = jnp.asarray(fitness, jnp.float64)
+            mask = real_entries(fitness, count)  # the GP never sees a failed training
+            y, _, _ = gp.standardize(-jnp.where(mask, fitness, 0.0), mask)  # GPyOpt minimises cost
             return one_hot(bodies), y, mask
 
         def fit_one(key, theta_prev, first, bodies, fitness, count):
@@ -312,7 +313,8 @@ class Algorithm(base.Algorithm):
             rng = numpy_rng(k_np)
             seen = encode(np.asarray(state.pool.bodies[t, :count]))
             if count == 0:
-                proposals[task] = Proposal(sample_uniform_valid(rng, n, seen), stats={"from_random": n})
+                # the initial design is random by design: not a fallback
+                proposals[task] = Proposal(sample_uniform_valid(rng, n, seen), stats={"initial_random": n})
                 continue
             candidates = sample_uniform_valid(rng, config.n_candidates, seen)
             order, rounded, ei_anchor, ei_opt = progs.propose(

@@ -441,8 +441,13 @@ class Algorithm(base.Algorithm):
                     not np.array_equal(genome_body(g, gc), b) for g, b in zip(genomes, bodies)):
                 raise ValueError(f"tell({task}): the bodies and fitness must be those ask proposed from this state, "
                                  "in order")
+            # neat-python needs a number: a failed training (NaN) gets one below every real fitness of the
+            # pool, so it ranks last in selection, elitism and stagnation; pool and log keep the NaN
+            real = np.concatenate([np.asarray(pool.fitness[t, :int(pool.count[t])]), fit])
+            real = real[np.isfinite(real)]
+            floor = float(real.min()) - 1.0 if real.size else -1.0
             for g, f in zip(genomes, fit):
-                g.fitness = float(f)
+                g.fitness = float(f) if np.isfinite(f) else floor
             with seeded_random(jax.random.fold_in(k_tell, t)):
                 population = run.reproduction.reproduce(neat_cfg, run.species, config.pop_size, generation)
                 if not run.species.species:  # complete extinction; reset_on_extinction is True in neat.cfg

@@ -27,7 +27,7 @@ from flax import struct
 
 from misco_jax.algorithms import base
 from misco_jax.algorithms.base import LoopConfig, Proposal, numpy_rng, pool_hashes, sample_unique
-from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool
+from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, ranking_fitness
 from misco_jax.algorithms.propose import body_hash
 from misco_jax.sim.body import has_actuator, is_connected, sample_robot
 
@@ -106,7 +106,7 @@ class Algorithm(base.Algorithm):
             seen = pool_hashes(state.pool, t)
             if count == 0:
                 bodies = sample_unique(lambda: sample_robot(rng), min(config.pop_size, config.budget), seen)
-                proposals[task] = Proposal(bodies, stats={"from_random": len(bodies)})
+                proposals[task] = Proposal(bodies, stats={"initial_random": len(bodies)})  # by design, not a fallback
                 continue
             parents = np.asarray(state.pool.bodies[t])[np.asarray(state.survivors[t, :int(state.n_survivors[t])])]
             n_children = min(config.pop_size - len(parents), config.budget - count)
@@ -141,8 +141,9 @@ class Algorithm(base.Algorithm):
             # survivors first, then this generation's children, ranked stably as Python's sorted() does
             population = np.concatenate([survivors[t, :n_surv[t]], np.arange(start, count)])
             fit = np.asarray(pool.fitness[t])[population]
-            ranked = population[np.argsort(-fit, kind="stable")]
-            k = min(num_survivors(count, config), len(ranked))
+            ranked = population[np.argsort(-ranking_fitness(fit), kind="stable")]
+            n_real = int(np.isfinite(fit).sum())  # a failed training survives only if nothing real is left
+            k = min(num_survivors(count, config), n_real if n_real else len(ranked))
             survivors[t, :k], n_surv[t] = ranked[:k], k
         new = state.replace(pool=pool, survivors=jnp.asarray(survivors, jnp.int32),
                             n_survivors=jnp.asarray(n_surv, jnp.int32), generation=jnp.int32(generation + 1))

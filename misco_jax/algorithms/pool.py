@@ -24,6 +24,20 @@ class Pool:
         return int(self.fitness.shape[1])
 
 
+def real_entries(fitness, count):
+    """Which entries of one task's pool (fitness (N,)) hold a real evaluation: index < count and a finite
+    fitness. A failed training (a non-finite loss, parameter or return) is stored as NaN: it is never
+    a real entry, so no selection, elite, survivor or surrogate uses it while a real one exists."""
+    xp = np if isinstance(fitness, np.ndarray) else jnp
+    return (xp.arange(fitness.shape[0]) < count) & xp.isfinite(fitness)
+
+
+def ranking_fitness(fitness):
+    """Fitness to rank by: a failed evaluation (NaN) ranks below every real one (-inf)."""
+    xp = np if isinstance(fitness, np.ndarray) else jnp
+    return xp.where(xp.isfinite(fitness), fitness, -xp.inf)
+
+
 @with_x64
 def empty_pool(num_tasks: int, capacity: int, shape=(5, 5)) -> Pool:
     return Pool(bodies=jnp.zeros((num_tasks, capacity) + tuple(shape), jnp.int8),
@@ -71,8 +85,8 @@ def ab_select(key, fitness, count, *, max_batch: int, max_elites: int, elites, t
     alpha = 0.7 elite share of n and softmax(f) without the 1.5. tau, elites and paper_alpha are data.
     slots (static, default max_batch) must be at least the largest n the pool can reach."""
     slots = max_batch if slots is None else slots
-    valid = jnp.arange(fitness.shape[0]) < count
-    n, n_elite = batch_sizes(count, max_batch, max_elites, elites)
+    valid = real_entries(fitness, count)  # failed trainings (NaN) are never drawn
+    n, n_elite = batch_sizes(jnp.sum(valid, dtype=jnp.asarray(count).dtype), max_batch, max_elites, elites)
     n_elite = jnp.where(paper_alpha, jnp.where(elites, jnp.floor(0.7 * n).astype(n.dtype), 0), n_elite)
     scale = jnp.where(paper_alpha, 1.0, tau)
     ranked = jnp.argsort(jnp.where(valid, -fitness, jnp.inf), stable=True)

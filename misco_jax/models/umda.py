@@ -39,11 +39,16 @@ def fit_frequencies(bodies: jnp.ndarray, weights: Optional[jnp.ndarray] = None) 
 def fit_top_fraction(bodies: jnp.ndarray, fitness: jnp.ndarray, fraction: float = 0.6) -> jnp.ndarray:
     """Version B: raw frequencies of the best round(fraction * n) bodies (15 of 25 for 0.6).
 
-    Ties go to the earlier body. `fraction` is static (it fixes a shape)."""
+    Ties go to the earlier body. `fraction` is static (it fixes a shape). A failed evaluation (NaN)
+    ranks below every real one and is left out while the top holds a real one."""
     n = bodies.shape[0]
     k = max(1, int(round(fraction * n)))
-    _, top = jax.lax.top_k(jnp.asarray(fitness), k)
-    return fit_frequencies(jnp.asarray(bodies)[top])
+    fitness = jnp.asarray(fitness)
+    real = jnp.isfinite(fitness)
+    top_f, top = jax.lax.top_k(jnp.where(real, fitness, -jnp.inf), k)
+    keep = jnp.isfinite(top_f)
+    weights = jnp.where(jnp.any(keep), keep, True).astype(jnp.float32)
+    return fit_frequencies(jnp.asarray(bodies)[top], weights)
 
 
 def sample_bodies(key, probs: jnp.ndarray, num: int) -> jnp.ndarray:
