@@ -97,7 +97,8 @@ def _fake_evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):
     return Evaluation(fitness, np.zeros(len(bodies), bool), lambda i: None)
 
 
-@pytest.mark.parametrize("algo", ["misco-a", "misco-b-no-vae", "misco-a-no-vae"])
+# misco-a (one task, the VAE) also runs, with the same checks, in tests/test_optimisation.py
+@pytest.mark.parametrize("algo", ["misco-b-no-vae", "misco-a-no-vae"])
 def test_loop_keeps_valid_unique_generations_without_recompiling(algo):
     config = misco.MiscoConfig(tasks=("Walker-v0", "Climber-v0"), algo=algo, pop_size=10, generations=4,
                                vae_updates_low=20, vae_updates_high=40, ppo=TINY_PPO)
