@@ -2,6 +2,7 @@
 import dataclasses
 import math
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -122,18 +123,18 @@ SMALL = dict(pop_size=8, generations=8, n_candidates=1000, ei_steps=30, gp_resta
 @pytest.fixture(scope="module")
 def run():
     config = bo.Config(**SMALL)
-    algo = bo.Algorithm(config)
+    chex.clear_trace_counter()
+    algo = bo.Algorithm(config, programs=bo.BOPrograms(config, max_traces=1))  # a retrace raises
     state = algo.init(jax.random.PRNGKey(0))
-    reports, traces = [], []
+    reports = []
     while not algo.done(state):
         [(state, report)] = run_generation([(algo, state)], fake_evaluate)
         reports.append(report)
-        traces.append(dict(bo.programs_for(config).trace_counts))
-    return config, algo, state, reports, traces
+    return config, algo, state, reports
 
 
 def test_budget_validity_uniqueness_and_no_retrace(run):
-    config, algo, state, reports, traces = run
+    config, algo, state, reports = run
     assert int(state.generation) == config.generations and algo.evaluations(state) == {"Walker-v0": config.budget}
     bodies = np.asarray(state.pool.bodies[0], np.int64)
     assert len(np.unique(bo.encode(bodies))) == config.budget  # new across the whole run
@@ -142,12 +143,11 @@ def test_budget_validity_uniqueness_and_no_retrace(run):
         assert len(task["bodies"]) == config.pop_size
         valid = bo.valid_mask(task["bodies"])
         np.testing.assert_array_equal(task["fitness"][~valid], bo.INVALID_FITNESS)
-    assert traces[1] == traces[-1] == {"fit": 1, "propose": 1}
     assert reports[-1]["gp"]["Walker-v0"]["refit"] is False and reports[0]["gp"]["Walker-v0"]["refit"] is True
 
 
 def test_bo_beats_random_search_on_actuator_count(run):
-    config, _, state, _, _ = run
+    config, _, state, _ = run
     fitness = np.sort(np.asarray(state.pool.fitness[0]))[::-1]
     random = [np.sort(np.isin(bo.sample_uniform_valid(np.random.default_rng(s), config.budget), (3, 4))
                       .sum((1, 2)))[::-1] for s in range(5)]
@@ -156,10 +156,10 @@ def test_bo_beats_random_search_on_actuator_count(run):
 
 
 def test_invalid_rounded_optimum_is_preset_not_trained(run, monkeypatch):
-    config, algo, _, _, _ = run
+    config, algo, _, _ = run
     state = algo.init(jax.random.PRNGKey(3))
     [(state, _)] = run_generation([(algo, state)], fake_evaluate)
-    progs = bo.programs_for(config)
+    progs = algo.programs()
     real = progs.propose
 
     def invalid_optima(*args):

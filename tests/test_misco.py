@@ -6,6 +6,7 @@ import subprocess
 import sys
 import time
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,7 +14,7 @@ import pytest
 
 import misco_jax  # noqa: F401
 from misco_jax.algorithms import misco
-from misco_jax.algorithms.base import Evaluation
+from misco_jax.algorithms.base import Evaluation, run_generation
 from misco_jax.algorithms.pool import ab_select, add_to_pool, empty_pool
 from misco_jax.algorithms.propose import is_valid, propose
 from misco_jax.rl.config import PPOConfig
@@ -103,14 +104,12 @@ def test_loop_keeps_valid_unique_generations_without_recompiling(algo):
     config = misco.MiscoConfig(tasks=("Walker-v0", "Climber-v0"), algo=algo, pop_size=10, generations=4,
                                vae_updates_low=20, vae_updates_high=40, ppo=TINY_PPO)
     state = misco.init(jax.random.PRNGKey(0), config)
-    progs = misco.programs_for(config)
-    counts = []
-    for _ in range(config.generations):
-        state, report = misco.step(state, config, evaluate=_fake_evaluate)
-        counts.append(dict(progs.trace_counts))
+    chex.clear_trace_counter()
+    algo = misco.MiscoAlgorithm(config, programs=misco.MiscoPrograms(config, max_traces=1))
+    for _ in range(config.generations):  # a second trace of sample or update raises
+        [(state, report)] = run_generation([(algo, state)], _fake_evaluate)
         for rep in report["tasks"].values():
             assert len({b.tobytes() for b in rep["bodies"]}) == 10 and all(is_valid(b) for b in rep["bodies"])
-    assert counts[-1] == counts[1], "recompiled after generation 1"
     assert state.pool.count.tolist() == [40, 40]
     assert np.asarray(state.pool.generation[0, :40]).tolist() == sum([[g] * 10 for g in range(4)], [])
 

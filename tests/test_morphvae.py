@@ -3,6 +3,7 @@ import dataclasses
 import math
 
 import misco_jax  # noqa: F401  (x64 on: the model must stay float32 explicitly)
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -103,7 +104,8 @@ def test_generation0_adam_reset_and_update_count():
     pool = state.pool
     for t in range(2):
         pool = add_to_pool(pool, t, np.full((4, 5, 5), 3), np.arange(4.0), 0)
-    progs = algo_mod.programs_for(config)
+    chex.clear_trace_counter()
+    progs = algo_mod.Programs(config, max_traces=1)  # n_updates and the reset flag are data: one trace
     count = lambda opt: int(opt[0].count)  # noqa: E731  (optax adam: (ScaleByAdamState, EmptyState))
     _, opt, _ = progs.update(state.params, state.opt_state, state.key, pool, jnp.int32(3), jnp.asarray(True))
     assert count(opt) == 1  # re-created before each of the 3 steps, as in the code's generation 0
@@ -111,24 +113,20 @@ def test_generation0_adam_reset_and_update_count():
     assert count(opt) == 3
     same, _, _ = progs.update(state.params, state.opt_state, state.key, pool, jnp.int32(0), jnp.asarray(False))
     assert all(bool(jnp.all(a == b)) for a, b in zip(jax.tree.leaves(same), jax.tree.leaves(state.params)))
-    assert progs.trace_counts["update"] == 1  # n_updates and the reset flag are data
 
 
 def test_loop_valid_unique_budget_and_no_retrace():
     config = algo_mod.Config(tasks=("Walker-v0", "Climber-v0"), pop_size=8, generations=3, vae_updates_low=5,
                              vae_updates_high=9, ppo=TINY_PPO)
     assert [config.vae_updates(g) for g in range(3)] == [5, 7, 9]
-    algo = algo_mod.Algorithm(config)
+    chex.clear_trace_counter()
+    algo = algo_mod.Algorithm(config, programs=algo_mod.Programs(config, max_traces=1))  # a retrace raises
     state = algo.init(jax.random.PRNGKey(0))
-    progs = algo_mod.programs_for(config)
-    traces = []
     while not algo.done(state):
         [(state, report)] = run_generation([(algo, state)], _fake_evaluate)
-        traces.append(dict(progs.trace_counts))
         assert report["model_updates"] == config.vae_updates(report["generation"])
         for rep in report["tasks"].values():
             assert len({b.tobytes() for b in rep["bodies"]}) == 8 and all(is_valid(b) for b in rep["bodies"])
-    assert traces[-1] == traces[0], "retraced after generation 0"
     assert state.pool.count.tolist() == [24, 24] and int(state.generation) == 3
     assert algo.evaluations(state) == {"Walker-v0": 24, "Climber-v0": 24}
 

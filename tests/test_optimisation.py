@@ -28,9 +28,12 @@ class _NoUpdate:
     """The algorithm's programs with a model update that takes no step: the deliberately broken control."""
 
     def __init__(self, progs):
-        self.sample = progs.sample
+        self._progs = progs
         self.update = lambda params, opt, key, pool, n, reset: progs.update(params, opt, key, pool, jnp.int32(0),
                                                                             reset)
+
+    def __getattr__(self, name):  # sample, init_params, optimizer: the real ones
+        return getattr(self._progs, name)
 
 
 def _algorithm(name: str, broken: bool):
@@ -49,14 +52,11 @@ def _algorithm(name: str, broken: bool):
 
 def _mean_fitness_per_generation(algo):
     state, means = algo.init(jax.random.PRNGKey(0)), []
-    traces = []
     while not algo.done(state):
         [(state, report)] = run_generation([(algo, state)], _pattern_evaluate)
         rep = report["tasks"]["Walker-v0"]
         assert len({b.tobytes() for b in rep["bodies"]}) == 10 and all(is_valid(b) for b in rep["bodies"])
         means.append(float(np.mean(rep["fitness"])))
-        traces.append(dict(getattr(algo.programs(), "trace_counts", {})))
-    assert traces[-1] == traces[1], "recompiled after generation 1"
     return means
 
 
@@ -67,3 +67,16 @@ def test_the_model_update_raises_fitness_and_a_broken_one_does_not(name):
     control = _mean_fitness_per_generation(_algorithm(name, broken=True))
     assert control[0] == means[0]  # the same first generation: only the update differs
     assert control[-1] - control[0] < MIN_GAIN, control
+
+
+def test_bounded_tracing_raises_on_a_retrace():
+    """What the no-recompile tests rely on: misco_jax.tracing.jit(fn, n) raises at the (n + 1)-th trace."""
+    import chex
+    from misco_jax import tracing
+    chex.clear_trace_counter()
+    f = tracing.jit(lambda x: x * 2, max_traces=1)
+    f(jnp.ones(3))
+    f(jnp.zeros(3))  # same shape: cached, no trace
+    with pytest.raises(AssertionError, match="traced > 1"):
+        f(jnp.ones(4))
+    assert tracing.jit(lambda x: x + 1)(jnp.ones(2)).shape == (2,)  # without a bound nothing is checked

@@ -1,4 +1,5 @@
 """Population PPO: configs, vmapped-vs-sequential equality, recompiles, padding, controllers and the CLI."""
+import dataclasses
 import json
 import os
 
@@ -12,7 +13,7 @@ from misco_jax.rl import networks as nets
 from misco_jax.rl.config import PPOConfig, PPOHyperparams
 from misco_jax.rl.controller import actor_action, export_controller, load_controller, save_controller
 from misco_jax.rl.normalize import init_rms, update_rms
-from misco_jax.rl.ppo import _normalised_obs, train, trainer_for
+from misco_jax.rl.ppo import PopulationTrainer, _normalised_obs, prepare, train
 
 WALKER_BODY = [[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]]
 SMALL_BODIES = [WALKER_BODY, [[4, 4, 4], [1, 0, 3]], [[3, 2, 4, 1, 3]]]
@@ -82,12 +83,14 @@ def test_vmapped_training_equals_one_by_one(walker, trained_together):
 
 
 def test_new_population_does_not_recompile(walker, trained_together):
-    trainer = trainer_for(walker, SMALL)
-    before = dict(trainer.trace_counts)
+    import chex
+    chex.clear_trace_counter()
+    trainer = PopulationTrainer(walker, dataclasses.replace(SMALL, hyper=PPOHyperparams()), max_traces=1)
     other = [[[1, 3, 3], [4, 0, 4]], [[3, 3], [3, 3]], WALKER_BODY]
     hyper = PPOHyperparams(learning_rate=np.array([1e-4, 2e-4, 3e-4]), clip_eps=0.2)
-    train(jax.random.PRNGKey(3), walker, other, SMALL, hyper=hyper)
-    assert trainer.trace_counts == before
+    for key, bodies, h in [(jax.random.PRNGKey(2), SMALL_BODIES, None), (jax.random.PRNGKey(3), other, hyper)]:
+        _, args = prepare(key, walker, bodies, SMALL, h)
+        trainer.run(*args)  # a second trace of init, block or finish raises (chex.assert_max_traces)
 
 
 def test_padded_slots_get_no_weight_and_no_gradient(walker, trained_together):

@@ -3,6 +3,7 @@ mutation, budget accounting with pending children, uniqueness across the run, no
 import dataclasses
 
 import misco_jax  # noqa: F401  (x64 on: the networks must stay float32 explicitly)
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -85,7 +86,8 @@ def test_gan_moves_its_samples_towards_the_positives():
     good[np.arange(4), 0, np.arange(4)] = 1  # four distinct mostly-vertical-actuator bodies
     bad = np.full((4, 5, 5), 2)
     pool = add_to_pool(state.pool, 0, np.concatenate([bad, good]), np.array([0, 0, 0, 0, 9, 9, 9, 9.0]), 0)
-    progs = algo_mod.programs_for(config)
+    chex.clear_trace_counter()
+    progs = algo_mod.Programs(config, max_traces=1)  # 300 updates instead of the config's 10: data, one trace
 
     def share_of_4(params):
         bodies = jnp.concatenate([progs.sample(params, jax.random.PRNGKey(i), 0) for i in range(20)])
@@ -95,7 +97,6 @@ def test_gan_moves_its_samples_towards_the_positives():
     params, _, d_loss, g_loss = progs.update(state.params, state.opt_state, jax.random.PRNGKey(1), pool,
                                              jnp.int32(300))
     after = share_of_4(params)
-    assert progs.trace_counts["update"] == 1  # 300 updates instead of the config's 10: data, no retrace
     assert before < 0.35 and after > 0.75, (before, after)
     assert np.isfinite(d_loss).all() and np.isfinite(g_loss).all()
 
@@ -124,8 +125,8 @@ def test_mutation_is_evogyms():
     assert body_hash(parent) not in {body_hash(k) for k in kids} and len(seen) == 1 + len(kids)
 
 
-def _run(config, key):
-    algo = algo_mod.Algorithm(config)
+def _run(config, key, programs=None):
+    algo = algo_mod.Algorithm(config, programs)
     state = algo.init(key)
     reports = []
     while not algo.done(state):
@@ -137,10 +138,9 @@ def _run(config, key):
 def test_loop_budget_children_uniqueness_improvement_and_no_retrace():
     config = algo_mod.Config(tasks=("Walker-v0", "Climber-v0"), pop_size=10, generations=5, gan_updates=100,
                              batch_size=32, ppo=TINY_PPO)
-    progs = algo_mod.programs_for(config)
-    algo, state, reports = _run(config, jax.random.PRNGKey(0))
-    traces = progs.trace_counts
-    assert traces == {"init": 1, "sample": 1, "update": 1}, "retraced after generation 0"
+    chex.clear_trace_counter()
+    progs = algo_mod.Programs(config, max_traces=1)  # a second trace of init, sample or update raises
+    algo, state, reports = _run(config, jax.random.PRNGKey(0), progs)
     assert state.pool.count.tolist() == [50, 50] == [config.budget] * 2
     assert int(state.pending_count.sum()) == 0  # none made after the last generation
     for report in reports:

@@ -89,8 +89,16 @@ class Algorithm(abc.ABC):
     JAX's 64-bit types on (`with_x64`, applied to each subclass's own methods): the pool's fitness and
     the models' float64 statistics stay float64 whatever the caller's configuration."""
 
-    def __init__(self, config):
+    # a function config -> this algorithm's compiled programs (cached per config), for those that have any
+    shared_programs = None
+
+    def __init__(self, config, programs=None):
         self.config = config
+        self._programs = programs  # programs to use instead of the shared ones (tests that bound tracing)
+
+    def programs(self):
+        """This algorithm's compiled programs: those given to the constructor, else the config's shared set."""
+        return self._programs if self._programs is not None else type(self).shared_programs(self.config)
 
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)

@@ -52,6 +52,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from misco_jax import tracing
 from misco_jax.algorithms import base
 from misco_jax.algorithms.base import LoopConfig, Proposal, numpy_rng
 from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, real_entries
@@ -224,11 +225,10 @@ def one_hot(bodies):
 class BOPrograms:
     """The compiled programs for one config: the hyper-parameter fit (all tasks) and one task's batch
     proposal. Pool contents, counts and keys are data, so nothing retraces after the first generation;
-    trace_counts records how often each was traced."""
+    with max_traces, tracing one more often raises (misco_jax.tracing.jit)."""
 
-    def __init__(self, config: Config):
+    def __init__(self, config: Config, max_traces: int | None = None):
         self.config = config
-        self.trace_counts = {"fit": 0, "propose": 0}
         cap, n_cand, n_anchor = config.budget, config.n_candidates, config.n_anchors
         n_rank = n_anchor + config.pop_size
         chunk = min(config.score_chunk, n_cand)
@@ -247,13 +247,11 @@ class BOPrograms:
                           tol=config.gp_tol)
 
         def fit(keys, theta, first, bodies, fitness, count):
-            self.trace_counts["fit"] += 1
             # tasks side by side only off the CPU, where batched Cholesky kernels can deadlock (gp.py)
             return gp.over_batch(lambda a: fit_one(a[0], a[1], first, *a[2:]), (keys, theta, bodies, fitness, count),
                                  gp.batch_restarts_default())
 
         def propose(key, theta, bodies, fitness, count, candidates):
-            self.trace_counts["propose"] += 1
             x, y, mask = data(bodies, fitness, count)
             post = gp.posterior(theta, x, y, mask)
             xc = one_hot(candidates)
@@ -282,8 +280,8 @@ class BOPrograms:
             rounded = jnp.argmax(xr.reshape(n_anchor, GRID[0] * GRID[1], NUM_MATERIALS), axis=-1)
             return order, rounded.reshape((n_anchor,) + GRID), ei(start), ei(xr)
 
-        self.fit = jax.jit(fit)
-        self.propose = jax.jit(propose)
+        self.fit = tracing.jit(fit, max_traces)
+        self.propose = tracing.jit(propose, max_traces)
 
 
 # One set of compiled programs per config (configs are frozen, hence hashable).
@@ -294,6 +292,8 @@ programs_for = functools.cache(BOPrograms)
 class Algorithm(base.Algorithm):
     """GPyOpt-style batch BO per task behind the common ask/tell contract (see base.py)."""
 
+    shared_programs = staticmethod(programs_for)
+
     def init(self, key) -> BOState:
         t = len(self.config.tasks)
         theta = jnp.tile(gp.make_theta(1.0, 1.0, gp.NOISE_INIT_FACTOR)[None], (t, 1))
@@ -301,7 +301,7 @@ class Algorithm(base.Algorithm):
                        generation=jnp.int32(0))
 
     def ask(self, state: BOState):
-        config, progs = self.config, programs_for(self.config)
+        config, progs = self.config, self.programs()
         key, k_ask = jax.random.split(state.key)
         proposals = {}
         for t, task in enumerate(config.tasks):
@@ -334,7 +334,7 @@ class Algorithm(base.Algorithm):
         return state.replace(key=key), proposals
 
     def tell(self, state: BOState, proposals: dict, fitness: dict):
-        config, progs = self.config, programs_for(self.config)
+        config, progs = self.config, self.programs()
         generation = int(state.generation)
         key, k_fit = jax.random.split(state.key)
         pool = state.pool

@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from misco_jax import tracing
 from misco_jax.algorithms.base import Algorithm, Proposal, numpy_rng, ppo_evaluate, run_generation, validate_common
 from misco_jax.algorithms.pool import Pool, ab_select, add_to_pool, batch_slots, empty_pool
 from misco_jax.algorithms.propose import propose
@@ -126,18 +127,16 @@ class MiscoPrograms:
     """The loop's compiled programs for one config: sampling and the per-generation model update.
 
     Generation, key, pool contents and the number of updates are data, so after the first generation
-    nothing recompiles; trace_counts records how often each was traced."""
+    nothing recompiles (with max_traces, tracing one more often raises: misco_jax.tracing.jit)."""
 
-    def __init__(self, config: MiscoConfig):
+    def __init__(self, config: MiscoConfig, max_traces: int | None = None):
         self.config = config
-        self.trace_counts = {"sample": 0, "update": 0}
         model_cfg = config.model_config()
         n_tasks, pop = len(config.tasks), config.pop_size
         self.optimizer = mecvae.make_optimizer()
         vae_step = mecvae.make_update(model_cfg, self.optimizer)
 
         def sample(params, key, task):
-            self.trace_counts["sample"] += 1
             if config.uses_vae:
                 return mecvae.sample_bodies(params, key, jnp.full((pop,), task, jnp.int32), model_cfg)
             return umda.sample_bodies(key, params[task], pop)
@@ -151,7 +150,6 @@ class MiscoPrograms:
             return bodies, mask
 
         def update(params, opt_state, key, pool: Pool, n_updates, reset_adam):
-            self.trace_counts["update"] += 1
             task_ids = jnp.repeat(jnp.arange(n_tasks, dtype=jnp.int32), config.batch_slots)
             if not config.uses_vae:
                 return _update_umda(params, key, pool, select, config), opt_state, jnp.zeros(())
@@ -170,8 +168,8 @@ class MiscoPrograms:
                                                             (params, opt_state, key, jnp.zeros((), jnp.float32)))
             return params, opt_state, total / jnp.maximum(n_updates, 1)
 
-        self.sample = jax.jit(sample)
-        self.update = jax.jit(update)
+        self.sample = tracing.jit(sample, max_traces)
+        self.update = tracing.jit(update, max_traces)
 
 
 def _update_umda(probs, key, pool: Pool, select, config: MiscoConfig):
@@ -209,11 +207,8 @@ def init(key, config: MiscoConfig) -> MiscoState:
 class ModelEDA(Algorithm):
     """The EDA skeleton MISCO and MorphVAE share: propose from the model per task (bounded, with the random
     fallback), keep every evaluated body, then `vae_updates(generation)` model updates. Subclasses give
-    `programs()`, an object with `sample(params, key, task)` and `update(params, opt_state, key, pool,
-    n_updates, reset_adam)`, and `init`."""
-
-    def programs(self):
-        raise NotImplementedError
+    `shared_programs` (config -> an object with `sample(params, key, task)` and `update(params, opt_state,
+    key, pool, n_updates, reset_adam)`) and `init`."""
 
     def ask(self, state):
         config, progs = self.config, self.programs()
@@ -245,8 +240,7 @@ class ModelEDA(Algorithm):
 class MiscoAlgorithm(ModelEDA):
     """MISCO-A/B and their ablations behind the common ask/tell contract (see base.py)."""
 
-    def programs(self):
-        return programs_for(self.config)
+    shared_programs = staticmethod(programs_for)
 
     def init(self, key) -> MiscoState:
         return init(key, self.config)

@@ -27,6 +27,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from misco_jax import tracing
 from misco_jax.algorithms import base
 from misco_jax.algorithms.base import Proposal, numpy_rng
 from misco_jax.algorithms.misco import GROUPS, MiscoConfig, ModelEDA
@@ -92,18 +93,16 @@ class Programs:
     """The compiled programs of one config: sampling, and the per-generation model update.
 
     The task, key, pool contents, the number of updates and the Adam reset flag are data, so after the
-    first generation nothing recompiles; trace_counts records how often each was traced."""
+    first generation nothing recompiles (with max_traces, tracing one more often raises: misco_jax.tracing.jit)."""
 
-    def __init__(self, config: Config):
+    def __init__(self, config: Config, max_traces: int | None = None):
         self.config = config
-        self.trace_counts = {"sample": 0, "update": 0}
         model_cfg = config.model_config()
         n_tasks, pop = len(config.tasks), config.pop_size
         self.optimizer = mecvae.make_optimizer()
         vae_step = model.make_update(model_cfg, self.optimizer)
 
         def sample(params, key, task):
-            self.trace_counts["sample"] += 1
             return model.sample_bodies(params, key, jnp.full((pop,), task, jnp.int32), model_cfg)
 
         def select(key, pool: Pool):
@@ -115,7 +114,6 @@ class Programs:
             return bodies, mask
 
         def update(params, opt_state, key, pool: Pool, n_updates, reset_adam):
-            self.trace_counts["update"] += 1
             task_ids = jnp.repeat(jnp.arange(n_tasks, dtype=jnp.int32), config.batch_slots)
 
             def one(_, carry):
@@ -134,8 +132,8 @@ class Programs:
             return params, opt_state, total / jnp.maximum(n_updates, 1)
 
         self.init_params = jax.jit(lambda key: model.init_params(key, model_cfg))
-        self.sample = jax.jit(sample)
-        self.update = jax.jit(update)
+        self.sample = tracing.jit(sample, max_traces)
+        self.update = tracing.jit(update, max_traces)
 
 
 # One set of compiled programs per config (configs are frozen, hence hashable).
@@ -145,12 +143,11 @@ programs_for = functools.cache(Programs)
 class Algorithm(ModelEDA):
     """MorphVAE behind the common ask/tell contract (see base.py)."""
 
+    shared_programs = staticmethod(programs_for)
+
     def init(self, key) -> State:
-        config, progs = self.config, programs_for(self.config)
+        config, progs = self.config, self.programs()
         key, k_model = jax.random.split(jnp.asarray(key))
         params = progs.init_params(k_model)
         return State(params=params, opt_state=progs.optimizer.init(params),
                      pool=empty_pool(len(config.tasks), config.budget), key=key, generation=jnp.int32(0))
-
-    def programs(self):
-        return programs_for(self.config)

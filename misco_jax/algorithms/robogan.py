@@ -46,6 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from misco_jax import tracing
 from misco_jax.algorithms import base
 from misco_jax.algorithms.base import Proposal, numpy_rng, pool_hashes
 from misco_jax.algorithms.ga import mutate  # EvoGym's GA mutation, shared with the GA baseline
@@ -133,23 +134,20 @@ class Programs:
     """The compiled programs of one config: init, sampling, and the per-generation GAN training.
 
     The task, key, pool contents and the number of updates are data, so after the first generation
-    nothing recompiles; trace_counts records how often each was traced."""
+    nothing recompiles (with max_traces, tracing one more often raises: misco_jax.tracing.jit)."""
 
-    def __init__(self, config: Config):
+    def __init__(self, config: Config, max_traces: int | None = None):
         self.config = config
-        self.trace_counts = {"init": 0, "sample": 0, "update": 0}
         gan_cfg = config.gan_config()
         n_tasks, pop, k, batch = len(config.tasks), config.pop_size, config.num_positives, config.batch_size
         self.optimizer = gan.make_optimizer(gan_cfg)
         gan_step = gan.make_update(gan_cfg, self.optimizer)
 
         def init(key):
-            self.trace_counts["init"] += 1
             params = jax.vmap(lambda kk: gan.init_params(kk, gan_cfg))(jax.random.split(key, n_tasks))
             return params, jax.vmap(lambda p: gan.init_opt_state(self.optimizer, p))(params)
 
         def sample(params, key, task):
-            self.trace_counts["sample"] += 1
             gen = jax.tree.map(lambda x: x[task], params["generator"])
             return gan.generate(gen, key, pop, gan_cfg)[1]
 
@@ -171,14 +169,13 @@ class Programs:
             return params, opt_state, d_total / n, g_total / n
 
         def update(params, opt_state, key, pool: Pool, n_updates):
-            self.trace_counts["update"] += 1
             keys = jax.random.split(key, n_tasks)
             return jax.vmap(train_one, in_axes=(0, 0, 0, 0, 0, 0, None))(
                 params, opt_state, keys, pool.bodies, pool.fitness, pool.count, n_updates)
 
-        self.init = jax.jit(init)
-        self.sample = jax.jit(sample)
-        self.update = jax.jit(update)
+        self.init = tracing.jit(init, max_traces)
+        self.sample = tracing.jit(sample, max_traces)
+        self.update = tracing.jit(update, max_traces)
 
 
 # One set of compiled programs per config (configs are frozen, hence hashable).
@@ -208,8 +205,10 @@ def ga_children(parents: np.ndarray, count: int, rng: np.random.Generator, seen:
 class Algorithm(base.Algorithm):
     """RoboGAN (our approximation) behind the common ask/tell contract (see base.py)."""
 
+    shared_programs = staticmethod(programs_for)
+
     def init(self, key) -> State:
-        config, progs = self.config, programs_for(self.config)
+        config, progs = self.config, self.programs()
         key, k_model = jax.random.split(jnp.asarray(key))
         params, opt_state = progs.init(k_model)
         n_tasks = len(config.tasks)
@@ -219,7 +218,7 @@ class Algorithm(base.Algorithm):
                      pool=empty_pool(n_tasks, config.budget), key=key, generation=jnp.int32(0))
 
     def ask(self, state: State):
-        config, progs = self.config, programs_for(self.config)
+        config, progs = self.config, self.programs()
         k_propose = jax.random.split(state.key, 3)[1]
         pending, counts = np.asarray(state.pending, np.int64), np.asarray(state.pending_count)
         proposals = {}
@@ -235,7 +234,7 @@ class Algorithm(base.Algorithm):
         return state, proposals
 
     def tell(self, state: State, proposals: dict, fitness: dict):
-        config, progs = self.config, programs_for(self.config)
+        config, progs = self.config, self.programs()
         generation = int(state.generation)
         key, _, k_tell = jax.random.split(state.key, 3)
         k_update, k_ga = jax.random.split(k_tell)

@@ -29,6 +29,7 @@ import numpy as np
 import optax
 from flax import struct
 
+from misco_jax import tracing
 from misco_jax.envs.env import ACTION_HIGH, ACTION_LOW, Env, EnvParams, EnvState
 from misco_jax.rl import networks as nets
 from misco_jax.rl.config import PPOConfig, PPOHyperparams, lr_at
@@ -433,21 +434,13 @@ class PopulationTrainer:
     them recompiles. With a mesh (axis 'bodies'), every program trains one slice of the population per
     device (`shard_map`; padded to split evenly, see _padded), and results come back to every process."""
 
-    def __init__(self, env: Env, config: PPOConfig, mesh=None):
+    def __init__(self, env: Env, config: PPOConfig, mesh=None, max_traces: int | None = None):
         self.env, self.config, self.mesh = env, config, mesh
-        self.trace_counts = {"init": 0, "block": 0, "finish": 0}
-        programs = _population_programs(env, config, mesh)
-
-        def counted(name, fn):
-            def traced(*args):
-                self.trace_counts[name] += 1
-                return fn(*args)
-            return traced
-
-        init, block, fin = (counted(n, f) for n, f in zip(("init", "block", "finish"), programs))
-        self.init = jax.jit(init)
-        self.block = jax.jit(block, donate_argnums=0)
-        self.finish = jax.jit(fin)
+        init, block, fin = _population_programs(env, config, mesh)
+        # with max_traces, tracing a program once more raises (tests: new bodies and hyperparameters are data)
+        self.init = tracing.jit(init, max_traces)
+        self.block = tracing.jit(block, max_traces, donate_argnums=0)
+        self.finish = tracing.jit(fin, max_traces)
 
     @staticmethod
     def _signature(keys, env_params, hyper):
