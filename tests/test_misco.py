@@ -15,6 +15,7 @@ import pytest
 import misco_jax  # noqa: F401
 from misco_jax.algorithms import misco
 from misco_jax.algorithms.base import Evaluation, run_generation
+from misco_jax.algorithms.eda import EDAPrograms
 from misco_jax.algorithms.pool import ab_select, add_to_pool, empty_pool
 from misco_jax.algorithms.propose import is_valid, propose
 from misco_jax.rl.config import PPOConfig
@@ -105,7 +106,7 @@ def test_loop_keeps_valid_unique_generations_without_recompiling(algo):
                                vae_updates_low=20, vae_updates_high=40, ppo=TINY_PPO)
     state = misco.init(jax.random.PRNGKey(0), config)
     chex.clear_trace_counter()
-    algo = misco.MiscoAlgorithm(config, programs=misco.MiscoPrograms(config, max_traces=1))
+    algo = misco.MiscoAlgorithm(config, programs=EDAPrograms(config, max_traces=1))
     for _ in range(config.generations):  # a second trace of sample or update raises
         [(state, report)] = run_generation([(algo, state)], _fake_evaluate)
         for rep in report["tasks"].values():

@@ -11,6 +11,7 @@ import optax
 import pytest
 
 from misco_jax.algorithms import morphvae as algo_mod
+from misco_jax.algorithms.eda import EDAPrograms
 from misco_jax.algorithms.base import Evaluation, run_generation
 from misco_jax.algorithms.pool import add_to_pool
 from misco_jax.algorithms.propose import is_valid
@@ -105,7 +106,7 @@ def test_generation0_adam_reset_and_update_count():
     for t in range(2):
         pool = add_to_pool(pool, t, np.full((4, 5, 5), 3), np.arange(4.0), 0)
     chex.clear_trace_counter()
-    progs = algo_mod.Programs(config, max_traces=1)  # n_updates and the reset flag are data: one trace
+    progs = EDAPrograms(config, max_traces=1)  # n_updates and the reset flag are data: one trace
     count = lambda opt: int(opt[0].count)  # noqa: E731  (optax adam: (ScaleByAdamState, EmptyState))
     _, opt, _ = progs.update(state.params, state.opt_state, state.key, pool, jnp.int32(3), jnp.asarray(True))
     assert count(opt) == 1  # re-created before each of the 3 steps, as in the code's generation 0
@@ -120,7 +121,7 @@ def test_loop_valid_unique_budget_and_no_retrace():
                              vae_updates_high=9, ppo=TINY_PPO)
     assert [config.vae_updates(g) for g in range(3)] == [5, 7, 9]
     chex.clear_trace_counter()
-    algo = algo_mod.Algorithm(config, programs=algo_mod.Programs(config, max_traces=1))  # a retrace raises
+    algo = algo_mod.Algorithm(config, programs=EDAPrograms(config, max_traces=1))  # a retrace raises
     state = algo.init(jax.random.PRNGKey(0))
     while not algo.done(state):
         [(state, report)] = run_generation([(algo, state)], _fake_evaluate)
