@@ -17,7 +17,7 @@ import numpy as np
 import misco_jax
 from misco_jax import metrics, viz
 from misco_jax.io import atomic_write_bytes
-from misco_jax.runs import FAILURE_POLICY, FORMAT
+from misco_jax.runs import FAILURE_POLICY, FORMAT, method_label
 
 # Row order and display names of the paper's tables (Fig. boxplot, Table MDS, Supp. Table ablation).
 MAIN_ALGOS = {"misco-a": "MISCO-A", "misco-b": "MISCO-B", "ga": "GA", "bo": "BO", "cppn-neat": "CPPN-NEAT",
@@ -31,27 +31,37 @@ class ReportError(Exception):
     """A run directory that cannot be reported on; the message names the path."""
 
 
-def is_ablation(algo: str) -> bool:
-    return _ABLATION_RE.match(algo) is not None
+def _split(method: str) -> tuple[str, str]:
+    """A method label (misco_jax.runs.method_label) as (algorithm, " [flags]" or "")."""
+    algo, sep, flags = method.partition(" [")
+    return algo, sep + flags
 
 
-def display_name(algo: str) -> str:
+def is_ablation(method: str) -> bool:
+    algo, flags = _split(method)
+    return not flags and _ABLATION_RE.match(algo) is not None
+
+
+def display_name(method: str) -> str:
+    algo, flags = _split(method)
     if algo in MAIN_ALGOS:
-        return MAIN_ALGOS[algo]
+        return MAIN_ALGOS[algo] + flags
     m = _ABLATION_RE.match(algo)
     if m:
-        return f"MISCO-{m.group(1).upper()} {ABLATIONS[m.group(2)]}"
-    return algo
+        return f"MISCO-{m.group(1).upper()} {ABLATIONS[m.group(2)]}" + flags
+    return method
 
 
-def algo_order(algo: str):
-    """Sort key: the paper's methods first, then each variant's ablations after it, then unknown names."""
+def algo_order(method: str):
+    """Sort key: the paper's methods first, then each variant's ablations after it, then unknown names; a
+    method with algorithm flags set follows its algorithm's default."""
+    algo, flags = _split(method)
     if algo in MAIN_ALGOS:
-        return (0, list(MAIN_ALGOS).index(algo), -1, "")
+        return (0, list(MAIN_ALGOS).index(algo), -1, flags)
     m = _ABLATION_RE.match(algo)
     if m:
-        return (0, list(MAIN_ALGOS).index(f"misco-{m.group(1)}"), list(ABLATIONS).index(m.group(2)), "")
-    return (1, 0, 0, algo)
+        return (0, list(MAIN_ALGOS).index(f"misco-{m.group(1)}"), list(ABLATIONS).index(m.group(2)), flags)
+    return (1, 0, 0, method)
 
 
 def ablation_order(algo: str):
@@ -74,7 +84,7 @@ class TaskRun:
 @dataclasses.dataclass(frozen=True)
 class Run:
     path: str
-    algo: str
+    algo: str  # the method: the algorithm, plus the algorithm flags it set (misco_jax.runs.method_label)
     seed: int
     preset: str | None
     pop_size: int | None
@@ -193,7 +203,7 @@ def load_run(path: str, warn=None) -> Run:
         tasks[t] = TaskRun(np.asarray(fit, dtype=np.float64), np.stack(bodies), np.asarray(gens, dtype=np.int64))
     seed = record.get("seed")
     pop = config.get("pop_size")
-    return Run(path=path, algo=config["algo"], seed=seed if isinstance(seed, int) else -1,
+    return Run(path=path, algo=method_label(config["algo"], config), seed=seed if isinstance(seed, int) else -1,
                preset=record.get("preset"), pop_size=pop if isinstance(pop, int) and pop > 0 else None, tasks=tasks,
                events=events)
 

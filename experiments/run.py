@@ -8,7 +8,8 @@ import time
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.misco import GROUPS
-from misco_jax.runs import (PRESET_TASKS, PRESETS, Run, RunError, build_config, default_out, print_summary)
+from misco_jax.runs import (PRESET_TASKS, PRESETS, Run, RunError, add_algorithm_flags, algorithm_flags, build_config,
+                            default_out, print_summary)
 from misco_jax.runtime import configure_command_line
 from misco_jax.sharding import population_mesh
 
@@ -24,10 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "generations, 10 PPO updates per body, about 5 minutes on a 2-core CPU; tiny: seconds, for tests")
     p.add_argument("--generations", type=int, default=None, help="override the preset's generations")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--selection", choices=["code", "paper"], default="code",
-                   help="MISCO: A-B balancing as coded (default) or the paper's fixed alpha = 0.7 with softmax(f)")
-    p.add_argument("--nca-update", choices=["residual", "concat"], default="residual")
-    p.add_argument("--attention-mask", choices=["code", "local"], default="code")
+    add_algorithm_flags(p)
     p.add_argument("--out", default=None, help="run directory (default runs/<algo>-<tasks>-seed<seed>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--no-progress", action="store_true")
@@ -35,8 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def make_config(args):
-    return build_config(args.algo, args.tasks, args.preset, args.generations, selection=args.selection,
-                        nca_update=args.nca_update, attention_mask=args.attention_mask)
+    return build_config(args.algo, args.tasks, args.preset, args.generations, **algorithm_flags(args))
 
 
 def main(argv=None) -> int:

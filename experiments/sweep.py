@@ -12,6 +12,7 @@ writes the files. A killed sweep continues with --resume; runs that had finished
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import os
 import sys
@@ -23,7 +24,8 @@ import jax
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.misco import GROUPS
-from misco_jax.runs import PRESETS, Run, RunError, build_config, print_summary
+from misco_jax.runs import (PRESETS, Run, RunError, add_algorithm_flags, algorithm_flags, build_config, method_label,
+                            print_summary)
 from misco_jax.runtime import configure_command_line
 from misco_jax.sharding import population_mesh
 
@@ -36,6 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
     p.add_argument("--preset", default="smoke", choices=sorted(PRESETS))
     p.add_argument("--generations", type=int, default=None, help="override the preset's generations")
+    add_algorithm_flags(p)  # applied to every run; run names then carry them (method_label)
     p.add_argument("--out", default=os.path.join("runs", "sweep"), help="folder holding one run directory per run")
     p.add_argument("--resume", action="store_true", help="continue the sweep in --out")
     p.add_argument("--devices", type=int, default=None,
@@ -47,8 +50,13 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def run_names(algos, groups, seeds):
-    return [(a, g, s, f"{a}-{g}-seed{s}") for a, g, s in itertools.product(algos, groups, seeds)]
+def run_name(config, group: str, seed: int) -> str:
+    """The run directory's name: algorithm, then the algorithm flags it set away from their defaults (only
+    flags its config has), group, seed; e.g. misco-a-selection-paper-g1-seed0."""
+    label = method_label(config.algo, dataclasses.asdict(config))
+    flags = label[len(config.algo):].strip(" []")
+    suffix = "".join("-" + part.replace("=", "-") for part in flags.split(", ") if part)
+    return f"{config.algo}{suffix}-{group}-seed{seed}"
 
 
 def main(argv=None) -> int:
@@ -69,9 +77,9 @@ def main(argv=None) -> int:
     configure_command_line()
     runs = []
     try:
-        for algo, group, seed, name in run_names(algos, groups, args.seeds):
-            config = build_config(algo, group, args.preset, args.generations)
-            out = os.path.join(args.out, name)
+        for algo, group, seed in itertools.product(algos, groups, args.seeds):
+            config = build_config(algo, group, args.preset, args.generations, **algorithm_flags(args))
+            out = os.path.join(args.out, run_name(config, group, seed))
             resume = args.resume and os.path.exists(os.path.join(out, "config.json"))
             runs.append(Run(out, config, args.preset, seed, resume, write=primary))
     except ValueError as e:

@@ -39,6 +39,38 @@ FAILURE_POLICY = ("a training that fails (a non-finite loss, controller paramete
                   "left out of every metric")
 
 
+# Settings that change what an algorithm does (the paper's readings of MISCO): the default (the authors'
+# code) first, then the alternatives, and what they mean. A run with another value is another method,
+# which the report keeps apart; algorithms without the setting ignore it.
+ALGORITHM_FLAG_CHOICES = {
+    "selection": (("code", "paper"), "MISCO: A-B balancing as coded (default) or the paper's fixed alpha = 0.7 "
+                                     "with softmax(f)"),
+    "nca_update": (("residual", "concat"), "MISCO's NCA update: the code's residual (default) or the paper's eq. 5"),
+    "attention_mask": (("code", "local"), "MISCO-attention: the code's inverted mask (default) or the paper's "
+                                          "neighbourhood"),
+}
+ALGORITHM_FLAGS = {k: choices[0] for k, (choices, _) in ALGORITHM_FLAG_CHOICES.items()}
+
+
+def add_algorithm_flags(parser) -> None:
+    """--selection, --nca-update, --attention-mask on a command line's argparse parser."""
+    for name, (choices, text) in ALGORITHM_FLAG_CHOICES.items():
+        parser.add_argument("--" + name.replace("_", "-"), choices=choices, default=choices[0], help=text)
+
+
+def algorithm_flags(args) -> dict:
+    """The algorithm flags of parsed arguments, as build_config's keywords."""
+    return {name: getattr(args, name) for name in ALGORITHM_FLAG_CHOICES}
+
+
+def method_label(algo: str, config: dict) -> str:
+    """The method a run belongs to: its algorithm, plus every algorithm flag it set away from the default,
+    e.g. "misco-a [selection=paper]"."""
+    changed = [f"{k.replace('_', '-')}={config[k]}" for k, default in ALGORITHM_FLAGS.items()
+               if k in config and config[k] != default]
+    return f"{algo} [{', '.join(changed)}]" if changed else algo
+
+
 def parse_tasks(text: str) -> tuple[str, ...]:
     if text in GROUPS:
         return GROUPS[text]

@@ -29,11 +29,11 @@ FITNESS = {
 SPECIAL_BODIES = {("misco-a", 0, "Walker-v0", 3): A_BODY, ("misco-a", 1, "Walker-v0", 3): B_BODY}
 
 
-def write_run(path, algo, seed, tasks: dict, extra: str = ""):
+def write_run(path, algo, seed, tasks: dict, extra: str = "", **config):
     """A run directory as experiments.run writes it; each generation evaluates every task in turn."""
     os.makedirs(path)
     record = {"format": 1, "preset": "tiny", "seed": seed,
-              "config": {"algo": algo, "tasks": list(tasks), "pop_size": POP, "generations": 2}}
+              "config": {"algo": algo, "tasks": list(tasks), "pop_size": POP, "generations": 2, **config}}
     with open(os.path.join(path, "config.json"), "w") as fh:
         json.dump(record, fh)
     lines = []
@@ -250,3 +250,16 @@ def test_clear_errors(tmp_path, capsys):
     with pytest.raises(R.ReportError, match="broken/config.json: cannot be read as JSON"):
         R.load_run(str(tmp_path / "broken"))
     assert not (tmp_path / "r").exists()  # nothing written before the inputs are checked
+
+
+def test_runs_with_algorithm_flags_are_reported_as_their_own_method(tmp_path):
+    tasks = {"Walker-v0": [1, 2, 3, 4]}
+    write_run(tmp_path / "a", "misco-a", 0, tasks, selection="code", nca_update="residual")
+    write_run(tmp_path / "b", "misco-a", 0, {"Walker-v0": [5, 6, 7, 8]}, selection="paper", nca_update="residual")
+    write_run(tmp_path / "c", "misco-a-no-nca", 0, tasks, selection="paper")
+    res = R.collect([R.load_run(str(tmp_path / n)) for n in "abc"])
+    assert res.algos == ["misco-a", "misco-a [selection=paper]", "misco-a-no-nca [selection=paper]"]
+    table = R.best_fitness_table(res, res.algos)
+    names = [row[0] for row in table.md_rows]
+    assert names == ["MISCO-A", "MISCO-A [selection=paper]", "MISCO-A w/o NCA [selection=paper]"]
+    assert not R.is_ablation("misco-a-no-nca [selection=paper]")  # not pooled with the default ablation
