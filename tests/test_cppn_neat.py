@@ -202,3 +202,33 @@ def test_config_validation_and_capacity():
             cppn_neat.Config(**{field: bad})
     with pytest.raises(ValueError, match="state_bytes"):
         cppn_neat.Algorithm(cppn_neat.Config(pop_size=5, generations=1, state_bytes=1000)).init(jax.random.PRNGKey(0))
+
+
+def test_state_is_json_data_and_another_format_is_refused():
+    import json
+    import pickle  # only to make a foreign checkpoint: the library never uses it
+    config = cppn_neat.Config(tasks=("Walker-v0",), pop_size=6, generations=3)
+    algo = cppn_neat.Algorithm(config)
+    state = algo.init(jax.random.PRNGKey(2))
+    [(state, _)] = run_generation([(algo, state)], fake_evaluate)
+    raw = np.asarray(state.neat[0, :int(state.neat_len[0])], np.uint8).tobytes()
+    data = json.loads(raw)  # plain JSON: genomes, species, indexers, innovations
+    assert data["format"] == cppn_neat.STATE_FORMAT and len(data["population"]) == 6
+    neat_cfg = cppn_neat.neat_config(config)
+    again = cppn_neat.encode_run(cppn_neat.decode_run(data, neat_cfg), neat_cfg.genome_config)
+    assert again == data  # decode then encode gives the same data
+    for blob, message in [(json.dumps({**data, "format": 99}).encode(), "format 99"),
+                          (pickle.dumps({"population": {}}), "not JSON")]:
+        buf = np.zeros(config.state_bytes, np.uint8)
+        buf[:len(blob)] = np.frombuffer(blob, np.uint8)
+        with pytest.raises(ValueError, match=message):
+            cppn_neat._unpack(buf, len(blob), neat_cfg)
+
+
+def test_no_library_module_uses_pickle():
+    import pathlib
+    root = pathlib.Path(__file__).resolve().parent.parent
+    for path in list((root / "misco_jax").rglob("*.py")) + list((root / "experiments").rglob("*.py")):
+        text = path.read_text()
+        for name in ("import pickle", "import cloudpickle", "import dill", "pickle.load", "pickle.dump"):
+            assert name not in text, (path, name)

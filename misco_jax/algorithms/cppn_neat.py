@@ -15,9 +15,10 @@ argmax of the CPPN's outputs, evaluated the way PyTorch-NEAT's `create_cppn` eva
   top 20 % parents, crossover + mutation, no elitism) and speciation make the next population; on complete
   extinction (every species stagnant) a fresh population replaces it (reset_on_extinction).
 
-neat-python's objects (genomes, species set, reproduction with its indexers, innovation tracker and
-stagnation, and the genome config's node indexer) are pickled into a fixed-capacity uint8 array per task, so
-the state is a pytree of arrays that orbax checkpoints and `init(key)` is its restore template. neat-python
+neat-python's state (genomes, species, the genome, species and node indexers and the innovation tracker) is
+written as JSON data (`encode_run`, format STATE_FORMAT; no pickle) into a fixed-capacity uint8 array per
+task, so the state is a pytree of arrays that orbax checkpoints and `init(key)` is its restore template; a
+state of another format is refused with a message. neat-python
 draws from Python's global `random`; every ask and tell seeds it from a key derived from the state's key and
 restores the caller's generator afterwards, so a resumed run reproduces a straight one exactly.
 
@@ -32,8 +33,7 @@ Differences from the reference, all forced by or chosen for neat-python 2.0 (Evo
   largest species until the total matches;
 * 2.0 returns a missing config item's default unconverted (single_structural_mutation's 'false' is a truthy
   string), so the config text below names every item, with 0.92's defaults;
-* the reproduction's `ancestors` record (never read by neat) is dropped when pickling, to keep the state
-  bounded;
+* the reproduction's `ancestors` record (never read by neat) is not stored, to keep the state bounded;
 * Python's `random` is re-seeded from the run's key at every ask and tell (the fork used one stream seeded
   once), so the state needs no generator state of its own."""
 from __future__ import annotations
@@ -41,8 +41,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import itertools
+import json
 import os
-import pickle
 import random
 import tempfile
 
@@ -60,7 +60,6 @@ from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool
 from misco_jax.algorithms.propose import body_hash, is_valid
 
 SHAPE = (5, 5)
-PICKLE_PROTOCOL = 4  # fixed, so a checkpoint does not depend on the writing Python's default
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,8 +72,8 @@ class Config(LoopConfig):
     min_species_size: int = 2  # neat-python 0.92's default, which the EvoGym cfg relied on
     # fresh random genomes tried per generation and task before giving up (measured: 1-45 are needed at pop 25)
     max_new_genomes: int = 20_000
-    # Bytes of pickled NEAT state per task. Measured over 40 generations at pop 25 (fake fitness, 3 seeds):
-    # 17-30 KB, not growing with the generation; it scales with pop_size and genome size: 256 KiB is ~8x margin.
+    # Bytes of NEAT state (JSON) per task. Measured over 40 generations at pop 25 (fake fitness): 33-54 KB,
+    # not growing with the generation; it scales with pop_size and genome size: 256 KiB is ~5x margin.
     state_bytes: int = 262_144
 
     def __post_init__(self):
@@ -248,25 +247,14 @@ def genome_body(genome, genome_config, shape=SHAPE) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------------- neat objects
 class Reproduction(neat.DefaultReproduction):
-    """neat's DefaultReproduction with a picklable genome indexer, no ancestry record in the pickle, and a spawn
-    adjustment that always reaches pop_size (see the module docstring)."""
+    """neat's DefaultReproduction with a spawn adjustment that always reaches pop_size (see the module
+    docstring)."""
 
     def _adjust_spawn_exact(self, spawn_amounts, pop_size, min_species_size):
         try:
             return super()._adjust_spawn_exact(list(spawn_amounts), pop_size, min_species_size)
         except RuntimeError:
             return fit_spawn(spawn_amounts, pop_size, min_species_size)
-
-    def __getstate__(self):
-        state = self.__dict__.copy()
-        # itertools.count does not pickle on every Python version: keep the id the next genome will get
-        state["genome_indexer"] = next(self.genome_indexer)
-        state["ancestors"] = {}
-        return state
-
-    def __setstate__(self, state):
-        self.__dict__.update(state)
-        self.genome_indexer = itertools.count(state["genome_indexer"])
 
 
 def fit_spawn(spawn_amounts, pop_size: int, min_species_size: int) -> list[int]:
@@ -296,23 +284,121 @@ class NeatRun:
     node_next: int | None  # the genome config's node indexer: the id the next new node gets
 
 
-def _pack(run: NeatRun, genome_config, capacity: int) -> tuple[np.ndarray, int]:
+STATE_FORMAT = 1  # version of the NEAT state's JSON layout (below); another version is refused on resume
+
+
+def _gene_fields(gene) -> dict:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(gene).items()}
+
+
+def _encode_genome(g) -> dict:
+    return {"key": g.key, "fitness": g.fitness,
+            "nodes": [_gene_fields(n) for n in g.nodes.values()],
+            "connections": [_gene_fields(c) for c in g.connections.values()]}
+
+
+def _decode_genome(d: dict, genome_type, genome_config):
+    g = genome_type(d["key"])
+    g.fitness = d["fitness"]
+    for fields in d["nodes"]:
+        node = genome_config.node_gene_type(fields["key"])
+        vars(node).update(fields)
+        g.nodes[node.key] = node
+    for fields in d["connections"]:
+        key = tuple(fields["key"])
+        conn = genome_config.connection_gene_type(key, fields.get("innovation"))
+        vars(conn).update({**fields, "key": key})
+        g.connections[key] = conn
+    return g
+
+
+def encode_run(run: NeatRun, genome_config) -> dict:
+    """One task's NEAT state as plain JSON data (format STATE_FORMAT): every genome (id, fitness, node genes,
+    connection genes with their innovation numbers), the species (id, created, last improved, representative,
+    member ids, fitness, adjusted fitness, fitness history), the genome-to-species map, the next ids of the
+    genome, species and node indexers, and the innovation tracker (global counter, this generation's
+    innovations). Python's `random` needs no state: every ask and tell seeds it from the run's key."""
+    genomes = dict(run.population)
+    for sp in run.species.species.values():
+        genomes.update(sp.members)
+    species = [{"key": sp.key, "created": sp.created, "last_improved": sp.last_improved,
+                "representative": None if sp.representative is None else _encode_genome(sp.representative),
+                "members": list(sp.members), "fitness": sp.fitness, "adjusted_fitness": sp.adjusted_fitness,
+                "fitness_history": list(sp.fitness_history)} for sp in run.species.species.values()]
+    tracker = run.reproduction.innovation_tracker
+    next_species = next(run.species.indexer)
+    run.species.indexer = itertools.count(next_species)
+    next_genome = next(run.reproduction.genome_indexer)
+    run.reproduction.genome_indexer = itertools.count(next_genome)
     indexer = genome_config.node_indexer
-    run.node_next = None if indexer is None else next(indexer)
-    blob = pickle.dumps(run, protocol=PICKLE_PROTOCOL)
+    node_next = None if indexer is None else next(indexer)
+    if indexer is not None:
+        genome_config.node_indexer = itertools.count(node_next)
+    return {"format": STATE_FORMAT,
+            "genomes": [_encode_genome(g) for g in genomes.values()],
+            "population": list(run.population),
+            "species": species,
+            "genome_to_species": [[gid, sid] for gid, sid in run.species.genome_to_species.items()],
+            "next_species": next_species, "next_genome": next_genome, "next_node": node_next,
+            "innovation": {"global_counter": tracker.global_counter,
+                           "generation": [[*k, v] for k, v in tracker.generation_innovations.items()]}}
+
+
+def decode_run(data: dict, neat_cfg) -> NeatRun:
+    """The inverse of encode_run, with neat-python objects built from `neat_cfg`; sets the genome config's node
+    indexer and innovation tracker, as neat-python's own Population keeps them."""
+    if not isinstance(data, dict) or data.get("format") != STATE_FORMAT:
+        found = data.get("format") if isinstance(data, dict) else type(data).__name__
+        raise ValueError(f"CPPN-NEAT state of format {found!r}; this version reads format {STATE_FORMAT} "
+                         "(a checkpoint written by another version cannot be resumed)")
+    gc = neat_cfg.genome_config
+    genomes = {d["key"]: _decode_genome(d, neat_cfg.genome_type, gc) for d in data["genomes"]}
+    reporters = ReporterSet()
+    stagnation = neat.DefaultStagnation(neat_cfg.stagnation_config, reporters)
+    reproduction = Reproduction(neat_cfg.reproduction_config, reporters, stagnation)
+    reproduction.genome_indexer = itertools.count(data["next_genome"])
+    tracker = reproduction.innovation_tracker
+    tracker.global_counter = data["innovation"]["global_counter"]
+    tracker.generation_innovations = {tuple(item[:-1]): item[-1] for item in data["innovation"]["generation"]}
+    species_set = neat.DefaultSpeciesSet(neat_cfg.species_set_config, reporters)
+    species_set.indexer = itertools.count(data["next_species"])
+    for d in data["species"]:
+        sp = neat.species.Species(d["key"], d["created"])
+        sp.last_improved, sp.fitness, sp.adjusted_fitness = d["last_improved"], d["fitness"], d["adjusted_fitness"]
+        sp.fitness_history = list(d["fitness_history"])
+        rep = d["representative"]
+        if rep is None:
+            sp.representative = None
+        elif rep["key"] in genomes and _encode_genome(genomes[rep["key"]]) == rep:
+            sp.representative = genomes[rep["key"]]  # a member: the same object, as before the checkpoint
+        else:
+            sp.representative = _decode_genome(rep, neat_cfg.genome_type, gc)
+        sp.members = {gid: genomes[gid] for gid in d["members"]}
+        species_set.species[sp.key] = sp
+    species_set.genome_to_species = {gid: sid for gid, sid in data["genome_to_species"]}
+    gc.node_indexer = None if data["next_node"] is None else itertools.count(data["next_node"])
+    gc.innovation_tracker = tracker
+    return NeatRun({gid: genomes[gid] for gid in data["population"]}, species_set, reproduction, data["next_node"])
+
+
+def _pack(run: NeatRun, genome_config, capacity: int) -> tuple[np.ndarray, int]:
+    blob = json.dumps(encode_run(run, genome_config), separators=(",", ":")).encode()
     if len(blob) > capacity:
-        raise ValueError(f"the pickled NEAT state is {len(blob)} bytes, over state_bytes = {capacity}; "
+        raise ValueError(f"the NEAT state is {len(blob)} bytes of JSON, over state_bytes = {capacity}; "
                          "raise Config.state_bytes")
     out = np.zeros(capacity, np.uint8)
     out[:len(blob)] = np.frombuffer(blob, np.uint8)
     return out, len(blob)
 
 
-def _unpack(data, length, genome_config) -> NeatRun:
-    run = pickle.loads(np.asarray(data[:int(length)], np.uint8).tobytes())
-    genome_config.node_indexer = None if run.node_next is None else itertools.count(run.node_next)
-    genome_config.innovation_tracker = run.reproduction.innovation_tracker
-    return run
+def _unpack(data, length, neat_cfg) -> NeatRun:
+    raw = np.asarray(data[:int(length)], np.uint8).tobytes()
+    try:
+        decoded = json.loads(raw.decode())
+    except (UnicodeDecodeError, ValueError):
+        raise ValueError("the CPPN-NEAT state is not JSON: a checkpoint written before format "
+                         f"{STATE_FORMAT} (a pickle) or a corrupt one; it cannot be resumed") from None
+    return decode_run(decoded, neat_cfg)
 
 
 def _key_seed(key) -> int:
@@ -375,7 +461,7 @@ def constrain(run: NeatRun, neat_cfg, seen: set, max_new: int) -> tuple[list, di
 # ------------------------------------------------------------------------------------------- algorithm
 @struct.dataclass
 class NeatState:
-    neat: jnp.ndarray  # (T, state_bytes) uint8: each task's pickled NeatRun
+    neat: jnp.ndarray  # (T, state_bytes) uint8: each task's NEAT state as UTF-8 JSON (encode_run), zero-padded
     neat_len: jnp.ndarray  # (T,) int32 bytes in use
     pool: Pool
     key: jnp.ndarray
@@ -414,7 +500,7 @@ class Algorithm(base.Algorithm):
         proposals, blobs = {}, {}
         for t, task in enumerate(config.tasks):
             neat_cfg = neat_config(config)
-            run = _unpack(data[t], lengths[t], neat_cfg.genome_config)
+            run = _unpack(data[t], lengths[t], neat_cfg)
             with seeded_random(jax.random.fold_in(k_ask, t)):
                 kept, stats = constrain(run, neat_cfg, pool_hashes(state.pool, t), config.max_new_genomes)
                 run.population = {gid: g for gid, g, _ in kept}
@@ -434,7 +520,7 @@ class Algorithm(base.Algorithm):
         for t, task in enumerate(config.tasks):
             neat_cfg = neat_config(config)
             gc = neat_cfg.genome_config
-            run = _unpack(data[t], lengths[t], gc)
+            run = _unpack(data[t], lengths[t], neat_cfg)
             bodies, fit = np.asarray(proposals[task].bodies), np.asarray(fitness[task], np.float64)
             genomes = list(run.population.values())
             if len(genomes) != len(bodies) or len(fit) != len(bodies) or any(
