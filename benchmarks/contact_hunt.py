@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 import misco_jax  # noqa: E402
 from benchmarks.common import machine_name, write_result  # noqa: E402
 from misco_jax.sim import physics  # noqa: E402
-from misco_jax.sim.body import sample_robot  # noqa: E402
+from misco_jax.bodies import sample_robot  # noqa: E402
 
 HOLD = 5
 

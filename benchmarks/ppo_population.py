@@ -38,7 +38,7 @@ import numpy as np  # noqa: E402
 from benchmarks.common import machine_name, write_result  # noqa: E402
 from misco_jax.rl.config import PPOConfig  # noqa: E402
 from misco_jax.rl.ppo import prepare  # noqa: E402
-from misco_jax.sim.body import sample_robot  # noqa: E402
+from misco_jax.bodies import sample_robot  # noqa: E402
 
 PAPER_UPDATES = 1001
 

@@ -53,7 +53,7 @@ def main(argv=None):
     bodies = [DEFAULT_BODY]
     if a.sampled:
         import numpy as np
-        from misco_jax.sim.body import sample_robot
+        from misco_jax.bodies import sample_robot
         rng = np.random.default_rng(0)
         bodies = [sample_robot(rng).tolist() for _ in range(a.sampled)]
     rows = {}

@@ -11,7 +11,8 @@ import pytest
 import misco_jax  # noqa: F401
 from misco_jax.algorithms import bo
 from misco_jax.algorithms.base import Evaluation, run_generation
-from misco_jax.algorithms.propose import is_valid
+from misco_jax.bodies import codes as body_codes
+from misco_jax.bodies import is_valid, valid_mask
 from misco_jax.models import gp
 
 
@@ -83,12 +84,12 @@ def test_valid_mask_and_uniform_sampler():
     rng = np.random.default_rng(0)
     bodies = np.concatenate([rng.integers(0, 5, (500, 5, 5)), rng.choice(5, (500, 5, 5), p=[.7, .1, .1, .05, .05]),
                              np.zeros((1, 5, 5), np.int64)])
-    np.testing.assert_array_equal(bo.valid_mask(bodies), [is_valid(b) for b in bodies])
+    np.testing.assert_array_equal(valid_mask(bodies), [is_valid(b) for b in bodies])
     first = bo.sample_uniform_valid(rng, 300)
-    more = bo.sample_uniform_valid(rng, 300, bo.encode(first))
+    more = bo.sample_uniform_valid(rng, 300, body_codes(first))
     both = np.concatenate([first, more])
     assert all(is_valid(b) for b in both)
-    assert len(np.unique(bo.encode(both))) == 600
+    assert len(np.unique(body_codes(both))) == 600
     # every voxel uniform over the 5 materials before rejection: empty is rarer than 0.2 after it
     share = np.bincount(both.reshape(-1), minlength=5) / both.size
     assert 0.1 < share[0] < 0.2 and np.all(np.abs(share[1:] - share[1:].mean()) < 0.03)
@@ -97,11 +98,11 @@ def test_valid_mask_and_uniform_sampler():
 def test_select_batch_keeps_invalid_optima_at_minus_ten_or_rechecks():
     rng = np.random.default_rng(1)
     anchors = bo.sample_uniform_valid(rng, 4)
-    reserve = bo.sample_uniform_valid(rng, 2, bo.encode(anchors))
+    reserve = bo.sample_uniform_valid(rng, 2, body_codes(anchors))
     invalid = np.zeros((5, 5), np.int64)
     invalid[0, 0], invalid[4, 4] = 3, 1  # disconnected
     rounded = np.stack([invalid, anchors[0], anchors[0], reserve[0]])
-    seen = bo.encode(reserve[:1])  # reserve[0] was evaluated already
+    seen = body_codes(reserve[:1])  # reserve[0] was evaluated already
     bodies, preset, stats = bo.select_batch(anchors, rounded, reserve, seen, 4)
     # invalid optimum kept at -10; anchors[0] as an optimum; its duplicate falls back to anchors[2]; the
     # evaluated reserve[0] falls back to anchors[3]
@@ -137,11 +138,11 @@ def test_budget_validity_uniqueness_and_no_retrace(run):
     config, algo, state, reports = run
     assert int(state.generation) == config.generations and algo.evaluations(state) == {"Walker-v0": config.budget}
     bodies = np.asarray(state.pool.bodies[0], np.int64)
-    assert len(np.unique(bo.encode(bodies))) == config.budget  # new across the whole run
+    assert len(np.unique(body_codes(bodies))) == config.budget  # new across the whole run
     for r in reports:
         task = r["tasks"]["Walker-v0"]
         assert len(task["bodies"]) == config.pop_size
-        valid = bo.valid_mask(task["bodies"])
+        valid = valid_mask(task["bodies"])
         np.testing.assert_array_equal(task["fitness"][~valid], bo.INVALID_FITNESS)
     assert reports[-1]["gp"]["Walker-v0"]["refit"] is False and reports[0]["gp"]["Walker-v0"]["refit"] is True
 
@@ -185,7 +186,7 @@ def test_invalid_rounded_optimum_is_preset_not_trained(run, monkeypatch):
     checked = bo.Algorithm(dataclasses.replace(config, recheck_constraint=True))
     monkeypatch.setattr(bo.programs_for(checked.config), "propose", invalid_optima)
     prop = checked.ask(state)[1]["Walker-v0"]
-    assert np.isnan(prop.preset).all() and bo.valid_mask(prop.bodies).all()
+    assert np.isnan(prop.preset).all() and valid_mask(prop.bodies).all()
 
 
 def test_config_validation():

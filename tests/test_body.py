@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 import misco_jax
-from misco_jax.sim.body import compile_object, is_connected, max_points, rigid_waves, sample_robot
+from misco_jax.bodies import is_connected, sample_robot
+from misco_jax.sim.body import compile_object, max_points, rigid_waves
 from misco_jax.sim.world import load_object
 
 FULL = np.full((5, 5), 3)

@@ -9,7 +9,7 @@ import pytest
 import misco_jax  # noqa: F401
 from misco_jax.algorithms import cppn_neat, registry
 from misco_jax.algorithms.base import Evaluation, run_generation
-from misco_jax.algorithms.propose import body_hash, is_valid
+from misco_jax.bodies import body_hash, is_valid
 
 
 def fake_evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):

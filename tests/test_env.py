@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import misco_jax
-from misco_jax.sim.body import sample_robot
+from misco_jax.bodies import sample_robot
 from misco_jax.sim.scene import Capacity
 
 TASK = "Carrier-v0"  # has a box, so moving objects beyond the robot are exercised too

@@ -6,7 +6,7 @@ import pytest
 import misco_jax  # noqa: F401
 from misco_jax.algorithms import ga
 from misco_jax.algorithms.base import Evaluation, run_generation
-from misco_jax.algorithms.propose import body_hash, is_valid
+from misco_jax.bodies import body_hash, is_valid, mutate
 
 
 def _fake_evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):
@@ -27,7 +27,7 @@ def test_mutate_keeps_rate_and_validity():
     parent = np.full((5, 5), 3)
     changed = []
     for _ in range(400):
-        child = ga.mutate(parent, rng, rate=0.1, attempts=50)
+        child = mutate(parent, rng, rate=0.1, attempts=50)
         assert child is not None and is_valid(child)
         changed.append(np.mean(child != parent))
     # a voxel changes with p = 0.1 * (1 - 1/7) (a mutation may redraw the same material) on the first attempt

@@ -17,7 +17,8 @@ from misco_jax.algorithms import misco
 from misco_jax.algorithms.base import Evaluation, run_generation
 from misco_jax.algorithms.eda import EDAPrograms
 from misco_jax.algorithms.pool import ab_select, add_to_pool, empty_pool
-from misco_jax.algorithms.propose import is_valid, propose
+from misco_jax.algorithms.propose import propose
+from misco_jax.bodies import is_valid
 from misco_jax.rl.config import PPOConfig
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from jax.scipy.stats import norm
 
+from misco_jax.bodies import from_one_hot, one_hot
 from misco_jax.models import mecvae as m
 from misco_jax.models import umda
 
@@ -66,11 +67,11 @@ def test_init_float32_and_distributions(params):
 
 def test_onehot_order_and_roundtrip():
     body = jnp.zeros((5, 5), jnp.int32).at[1, 3].set(4).at[4, 0].set(2)
-    onehot = m.bodies_to_onehot(body)
+    onehot = one_hot(body)
     assert onehot.shape == (125,) and onehot.dtype == jnp.float32 and float(onehot.sum()) == 25
     assert onehot[5 * (5 * 1 + 3) + 4] == 1 and onehot[5 * (5 * 4 + 0) + 2] == 1 and onehot[5 * 7 + 0] == 1
     bodies = jax.random.randint(jax.random.PRNGKey(1), (3, 5, 5), 0, 5)
-    np.testing.assert_array_equal(m.onehot_to_bodies(m.bodies_to_onehot(bodies)), bodies)
+    np.testing.assert_array_equal(from_one_hot(one_hot(bodies)), bodies)
 
 
 def test_neighbour_stack_zero_padding():

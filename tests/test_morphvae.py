@@ -14,7 +14,7 @@ from misco_jax.algorithms import morphvae as algo_mod
 from misco_jax.algorithms.eda import EDAPrograms
 from misco_jax.algorithms.base import Evaluation, run_generation
 from misco_jax.algorithms.pool import add_to_pool
-from misco_jax.algorithms.propose import is_valid
+from misco_jax.bodies import is_valid
 from misco_jax.models import morphvae as m
 from misco_jax.models.mecvae import param_count
 from misco_jax.rl.config import PPOConfig

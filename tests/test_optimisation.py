@@ -8,7 +8,7 @@ import pytest
 import misco_jax  # noqa: F401
 from misco_jax.algorithms import misco, morphvae
 from misco_jax.algorithms.base import Evaluation, run_generation
-from misco_jax.algorithms.propose import is_valid
+from misco_jax.bodies import is_valid
 from misco_jax.rl.config import PPOConfig
 
 TINY_PPO = PPOConfig(num_envs=2, num_steps=8, num_minibatches=2, update_epochs=1, num_updates=1, eval_interval=100)

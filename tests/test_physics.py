@@ -129,7 +129,7 @@ def test_reach_filter_drops_only_pairs_without_contacts():
     """The corner-in-box filter (physics.reach) must keep every pair that makes a contact: the forces
     with and without it are the same bits, on landings (Jumper) and robot-package contact (Carrier),
     and it must actually drop pairs (adjacent cells of one body)."""
-    from misco_jax.sim.body import sample_robot
+    from misco_jax.bodies import sample_robot
     rng = np.random.default_rng(3)
     dropped = 0
     for task in ("Jumper-v0", "Carrier-v0"):

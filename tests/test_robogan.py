@@ -13,7 +13,7 @@ from flax import serialization
 from misco_jax.algorithms import robogan as algo_mod
 from misco_jax.algorithms.base import Evaluation, run_generation
 from misco_jax.algorithms.pool import add_to_pool
-from misco_jax.algorithms.propose import body_hash, is_valid
+from misco_jax.bodies import body_hash, is_valid
 from misco_jax.models import robogan as gan
 from misco_jax.rl.config import PPOConfig
 

@@ -10,7 +10,7 @@ SCRIPT = r"""
 import numpy as np, jax, jax.numpy as jnp
 import misco_jax
 from misco_jax.sharding import shard_batch, split_over_devices
-from misco_jax.sim.body import sample_robot
+from misco_jax.bodies import sample_robot
 
 assert len(jax.local_devices()) == 2
 env = misco_jax.make("Catcher-v0")  # a box, random layouts per env, and terrain shared by the batch

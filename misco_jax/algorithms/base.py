@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from misco_jax.bodies import body_hash
 from misco_jax.rl.config import PPOConfig
 from misco_jax.sim.numerics import with_x64
 
@@ -146,7 +147,6 @@ def numpy_rng(key) -> np.random.Generator:
 
 def sample_unique(draw: Callable[[], np.ndarray], count: int, seen: set, *, max_tries: int = 100_000) -> np.ndarray:
     """`count` bodies from draw() (each valid) whose hashes are not in `seen`; adds them to `seen`."""
-    from misco_jax.algorithms.propose import body_hash
     out = []
     for _ in range(max_tries):
         if len(out) == count:
@@ -163,7 +163,6 @@ def sample_unique(draw: Callable[[], np.ndarray], count: int, seen: set, *, max_
 
 def pool_hashes(pool, task: int) -> set:
     """Hashes of every body already evaluated for one task."""
-    from misco_jax.algorithms.propose import body_hash
     n = int(pool.count[task])
     return {body_hash(b) for b in np.asarray(pool.bodies[task, :n])}
 

@@ -54,12 +54,11 @@ from flax import struct
 
 from misco_jax import tracing
 from misco_jax.algorithms import base
+from misco_jax.bodies import NUM_MATERIALS, SHAPE, body_hash, codes, one_hot, valid_mask
 from misco_jax.algorithms.base import LoopConfig, Proposal, numpy_rng
 from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, real_entries
 from misco_jax.models import gp
 
-GRID = (5, 5)
-NUM_MATERIALS = 5
 INVALID_FITNESS = -10.0  # EvoGym's eval_genome_cost returns cost 10 for an invalid design
 
 
@@ -116,64 +115,29 @@ class BOState:
 
 
 # ------------------------------------------------------------------------------------------- host helpers
-_POWERS = NUM_MATERIALS ** np.arange(GRID[0] * GRID[1] - 1, -1, -1, dtype=np.int64)
-
-
-def encode(bodies) -> np.ndarray:
-    """Base-5 codes (n,) int64 of bodies (n, 5, 5): equal codes <=> equal bodies (5^25 < 2^63)."""
-    flat = np.asarray(bodies, np.int64).reshape(-1, GRID[0] * GRID[1])
-    return flat @ _POWERS
-
-
-def valid_mask(bodies) -> np.ndarray:
-    """is_valid for a batch (n, H, W) at once: non-empty, 4-connected, with an actuator."""
-    bodies = np.asarray(bodies)
-    n = len(bodies)
-    if n == 0:
-        return np.zeros(0, bool)
-    filled = bodies != 0
-    flat = filled.reshape(n, -1)
-    nonempty = flat.any(axis=1)
-    reach = np.zeros_like(flat)
-    reach[np.arange(n), np.argmax(flat, axis=1)] = nonempty
-    reach = reach.reshape(filled.shape)
-    for _ in range(flat.shape[1]):  # a flood fill from the first filled cell; a path has < H*W steps
-        grown = reach.copy()
-        grown[:, 1:] |= reach[:, :-1]
-        grown[:, :-1] |= reach[:, 1:]
-        grown[:, :, 1:] |= reach[:, :, :-1]
-        grown[:, :, :-1] |= reach[:, :, 1:]
-        grown &= filled
-        if np.array_equal(grown, reach):
-            break
-        reach = grown
-    actuator = ((bodies == 3) | (bodies == 4)).reshape(n, -1).any(axis=1)
-    return nonempty & actuator & (reach == filled).reshape(n, -1).all(axis=1)
-
-
 def sample_uniform_valid(rng: np.random.Generator, count: int, exclude=(), *, max_rounds: int = 1000) -> np.ndarray:
     """`count` distinct valid bodies, every voxel uniform over the 5 materials (GPyOpt's random design of
     a categorical space under the constraint), none whose code is in `exclude`."""
     taken = np.asarray(list(exclude) if not isinstance(exclude, np.ndarray) else exclude, np.int64)
-    out, codes = [], np.zeros(0, np.int64)
+    out, drawn = [], np.zeros(0, np.int64)
     for _ in range(max_rounds):
         need = count - sum(len(o) for o in out)
         if need <= 0:
             break
-        draw = rng.integers(0, NUM_MATERIALS, size=(max(256, int(1.5 * need)),) + GRID)
+        draw = rng.integers(0, NUM_MATERIALS, size=(max(256, int(1.5 * need)),) + SHAPE)
         draw = draw[valid_mask(draw)]
-        c = encode(draw)
+        c = codes(draw)
         _, first = np.unique(c, return_index=True)
         first.sort()
         draw, c = draw[first], c[first]
-        new = ~np.isin(c, taken) & ~np.isin(c, codes)
+        new = ~np.isin(c, taken) & ~np.isin(c, drawn)
         draw, c = draw[new][:need], c[new][:need]
         out.append(draw)
-        codes = np.concatenate([codes, c])
+        drawn = np.concatenate([drawn, c])
     got = sum(len(o) for o in out)
     if got < count:
         raise RuntimeError(f"found only {got} of {count} new valid designs in {max_rounds} rounds")
-    return np.concatenate(out).astype(np.int64) if out else np.zeros((0,) + GRID, np.int64)
+    return np.concatenate(out).astype(np.int64) if out else np.zeros((0,) + SHAPE, np.int64)
 
 
 def select_batch(anchors, rounded, reserve, seen, count: int, *, recheck_constraint: bool = False):
@@ -189,7 +153,7 @@ def select_batch(anchors, rounded, reserve, seen, count: int, *, recheck_constra
     stats = {"from_optimum": 0, "from_anchor": 0, "from_reserve": 0, "invalid": 0, "rechecked": 0}
 
     def take(body, valid, source):
-        taken.add(int(encode(body[None])[0]))
+        taken.add(body_hash(body))
         bodies.append(body)
         preset.append(np.nan if valid else INVALID_FITNESS)
         stats[source] += 1
@@ -202,23 +166,17 @@ def select_batch(anchors, rounded, reserve, seen, count: int, *, recheck_constra
         if replaced:
             stats["rechecked"] += 1
             x, ok = a, True
-        if int(encode(x[None])[0]) not in taken:
+        if body_hash(x) not in taken:
             take(x, bool(ok), "from_anchor" if replaced else "from_optimum")
-        elif int(encode(a[None])[0]) not in taken:
+        elif body_hash(a) not in taken:
             take(a, True, "from_anchor")
     for r in np.asarray(reserve, np.int64):
         if len(bodies) == count:
             break
-        if int(encode(r[None])[0]) not in taken:
+        if body_hash(r) not in taken:
             take(r, True, "from_reserve")
-    out = np.stack(bodies) if bodies else np.zeros((0,) + GRID, np.int64)
+    out = np.stack(bodies) if bodies else np.zeros((0,) + SHAPE, np.int64)
     return out, np.asarray(preset, np.float64), stats
-
-
-def one_hot(bodies):
-    """(..., 5, 5) ints -> (..., 125) float64, voxel-major as GPyOpt unzips a categorical space."""
-    x = jax.nn.one_hot(jnp.asarray(bodies, jnp.int32), NUM_MATERIALS, dtype=jnp.float64)
-    return x.reshape(x.shape[:-3] + (GRID[0] * GRID[1] * NUM_MATERIALS,))
 
 
 # ------------------------------------------------------------------------------------------- programs
@@ -238,7 +196,7 @@ class BOPrograms:
             fitness = jnp.asarray(fitness, jnp.float64)
             mask = real_entries(fitness, count)  # the GP never sees a failed training
             y, _, _ = gp.standardize(-jnp.where(mask, fitness, 0.0), mask)  # GPyOpt minimises cost
-            return one_hot(bodies), y, mask
+            return one_hot(bodies, jnp.float64), y, mask
 
         def fit_one(key, theta_prev, first, bodies, fitness, count):
             x, y, mask = data(bodies, fitness, count)
@@ -254,7 +212,7 @@ class BOPrograms:
         def propose(key, theta, bodies, fitness, count, candidates):
             x, y, mask = data(bodies, fitness, count)
             post = gp.posterior(theta, x, y, mask)
-            xc = one_hot(candidates)
+            xc = one_hot(candidates, jnp.float64)
             padded = jnp.concatenate([xc, jnp.zeros((n_chunks * chunk - n_cand, xc.shape[1]), xc.dtype)])
             mean, var = jax.lax.map(lambda xb: gp.predict(post, xb), padded.reshape(n_chunks, chunk, -1))
             mean, std = mean.reshape(-1)[:n_cand], jnp.sqrt(var.reshape(-1)[:n_cand])
@@ -277,8 +235,8 @@ class BOPrograms:
                 return jnp.clip(optax.apply_updates(xr, updates), 0.0, 1.0), opt_state
 
             xr, _ = jax.lax.fori_loop(0, config.ei_steps, step, (start, opt.init(start)))
-            rounded = jnp.argmax(xr.reshape(n_anchor, GRID[0] * GRID[1], NUM_MATERIALS), axis=-1)
-            return order, rounded.reshape((n_anchor,) + GRID), ei(start), ei(xr)
+            rounded = jnp.argmax(xr.reshape(n_anchor, SHAPE[0] * SHAPE[1], NUM_MATERIALS), axis=-1)
+            return order, rounded.reshape((n_anchor,) + SHAPE), ei(start), ei(xr)
 
         self.fit = tracing.jit(fit, max_traces)
         self.propose = tracing.jit(propose, max_traces)
@@ -311,7 +269,7 @@ class Algorithm(base.Algorithm):
                 continue
             k_np, k_draw = jax.random.split(jax.random.fold_in(k_ask, t))
             rng = numpy_rng(k_np)
-            seen = encode(np.asarray(state.pool.bodies[t, :count]))
+            seen = codes(np.asarray(state.pool.bodies[t, :count]))
             if count == 0:
                 # the initial design is random by design: not a fallback
                 proposals[task] = Proposal(sample_uniform_valid(rng, n, seen), stats={"initial_random": n})
@@ -325,7 +283,7 @@ class Algorithm(base.Algorithm):
                                                  candidates[order[config.n_anchors:]], seen, n,
                                                  recheck_constraint=config.recheck_constraint)
             if len(bodies) < n:  # the ranked candidates ran out of new designs: fresh random ones
-                extra = sample_uniform_valid(rng, n - len(bodies), np.concatenate([seen, encode(bodies)]))
+                extra = sample_uniform_valid(rng, n - len(bodies), np.concatenate([seen, codes(bodies)]))
                 bodies = np.concatenate([bodies, extra])
                 preset = np.concatenate([preset, np.full(len(extra), np.nan)])
             stats.update(from_random=n - sum(stats[k] for k in ("from_optimum", "from_anchor", "from_reserve")),

@@ -28,11 +28,7 @@ from flax import struct
 from misco_jax.algorithms import base
 from misco_jax.algorithms.base import LoopConfig, Proposal, numpy_rng, pool_hashes, sample_unique
 from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, ranking_fitness
-from misco_jax.algorithms.propose import body_hash
-from misco_jax.sim.body import has_actuator, is_connected, sample_robot
-
-MUTATION_PRIOR = np.array([0.6, 0.2, 0.2, 0.2, 0.2]) / 1.4
-
+from misco_jax.bodies import body_hash, mutate, sample_robot
 
 @dataclasses.dataclass(frozen=True)
 class Config(LoopConfig):
@@ -73,17 +69,6 @@ def num_survivors(evaluations: int, config: Config) -> int:
     m = config.budget
     share = (m - evaluations - 1) / max(m - 1, 1) * config.survival_high
     return max(config.min_survivors, math.ceil(config.pop_size * share))
-
-
-def mutate(parent: np.ndarray, rng: np.random.Generator, rate: float = 0.1, attempts: int = 50):
-    """EvoGym's mutate: a valid child, or None after `attempts` rounds (mutations accumulate across rounds)."""
-    child = np.array(parent, np.int64)
-    for _ in range(attempts):
-        hit = rng.uniform(size=child.shape) < rate
-        child = np.where(hit, rng.choice(5, size=child.shape, p=MUTATION_PRIOR), child)
-        if is_connected(child) and has_actuator(child):
-            return child
-    return None
 
 
 class Algorithm(base.Algorithm):

@@ -3,17 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from misco_jax.sim.body import has_actuator, is_connected, sample_robot
-
-
-def body_hash(body) -> str:
-    return "".join(str(int(v)) for v in np.asarray(body).reshape(-1))
-
-
-def is_valid(body) -> bool:
-    """EvoGym's rule: 4-connected non-empty voxels (at least one) and at least one actuator."""
-    grid = np.asarray(body)
-    return bool(np.any(grid != 0)) and is_connected(grid) and has_actuator(grid)
+from misco_jax.bodies import body_hash, is_valid, sample_robot
 
 
 def propose(draw, count: int, rng: np.random.Generator, *, max_draws: int = 400, seen=None,

@@ -25,7 +25,7 @@ must be reported as an approximation. Our choices:
   and one generator step on `batch_size` (64) positives drawn uniformly with replacement from the elite
   set and as many fresh generator samples;
 * GA step: EvoGym's GA mutation (`examples/utils/algo_utils.py` mutate, reference section 6.1; the GA
-  baseline's `misco_jax.algorithms.ga.mutate`): copy a parent drawn uniformly from the elite set; each
+  baseline's `misco_jax.bodies.mutate`): copy a parent drawn uniformly from the elite set; each
   voxel mutates with probability 0.1 to a material from the sampler prior (3/7 empty, 1/7 each other);
   repeat on the same child, up to 50 times, until it is valid; keep it only if it has never been
   evaluated or already made this step. EvoGym's loop over parents is unbounded; here it stops after
@@ -49,11 +49,10 @@ from flax import struct
 from misco_jax import tracing
 from misco_jax.algorithms import base
 from misco_jax.algorithms.base import Proposal, numpy_rng, pool_hashes
-from misco_jax.algorithms.ga import mutate  # EvoGym's GA mutation, shared with the GA baseline
 from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, ranking_fitness, real_entries
-from misco_jax.algorithms.propose import body_hash, propose
+from misco_jax.algorithms.propose import propose
+from misco_jax.bodies import body_hash, mutate, one_hot
 from misco_jax.models import robogan as gan
-from misco_jax.models.mecvae import bodies_to_onehot
 
 NAME = "robogan"
 
@@ -153,7 +152,7 @@ class Programs:
 
         def train_one(params, opt_state, key, bodies, fitness, count, n_updates):
             elite, n_real = elite_indices(fitness, count, k)
-            elite_onehot = bodies_to_onehot(bodies[elite].astype(jnp.int32))  # (k, 125)
+            elite_onehot = one_hot(bodies[elite].astype(jnp.int32))  # (k, 125)
 
             def one(_, carry):
                 params, opt_state, key, d_total, g_total = carry

@@ -38,7 +38,7 @@ an ordinary argument and a different config compiles a different program):
     elbo_loss(params, key, bodies, task_ids, config, weights=None) -> scalar, summed over the batch
     make_optimizer(...) -> optax Adam(1e-4, b1 0.95, b2 0.999, eps 1e-8)
     make_update(config, optimizer=None) -> update(params, opt_state, key, bodies, task_ids, weights=None)
-    bodies_to_onehot(bodies) / onehot_to_bodies(onehot); param_count(params); block_param_counts(params)
+    param_count(params); block_param_counts(params) (one-hot encoding: misco_jax.bodies.one_hot)
 """
 from __future__ import annotations
 
@@ -51,9 +51,10 @@ import optax
 from flax import linen as nn
 from flax import struct
 
-GRID = 5
-NUM_VOXELS = GRID * GRID
-NUM_MATERIALS = 5
+from misco_jax.bodies import NUM_MATERIALS, SHAPE, one_hot
+
+GRID = SHAPE[0]  # the model's grid is the design space's (a square)
+NUM_VOXELS = SHAPE[0] * SHAPE[1]
 ONEHOT_DIM = NUM_VOXELS * NUM_MATERIALS
 HIDDEN_STD = 1e-3
 LOG_2PI = math.log(2.0 * math.pi)
@@ -342,24 +343,6 @@ class MECVAE(nn.Module):
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Encoding helpers
-
-
-def bodies_to_onehot(bodies: jnp.ndarray) -> jnp.ndarray:
-    """(..., 5, 5) int materials -> (..., 125) float32: voxel v = 5 * row + col, then material 0..4."""
-    bodies = jnp.asarray(bodies)
-    onehot = jax.nn.one_hot(bodies, NUM_MATERIALS, dtype=jnp.float32)
-    return onehot.reshape(bodies.shape[:-2] + (ONEHOT_DIM,))
-
-
-def onehot_to_bodies(onehot: jnp.ndarray) -> jnp.ndarray:
-    """(..., 125) one-hot -> (..., 5, 5) int32 (argmax per voxel block, the inverse of bodies_to_onehot)."""
-    onehot = jnp.asarray(onehot)
-    blocks = onehot.reshape(onehot.shape[:-1] + (GRID, GRID, NUM_MATERIALS))
-    return jnp.argmax(blocks, axis=-1).astype(jnp.int32)
-
-
-# ----------------------------------------------------------------------------------------------------------
 # Pure-function API
 
 
@@ -384,7 +367,7 @@ def encode(params, bodies, task_ids, config: MECVAEConfig):
     """q(H | X, t) for bodies (n, 5, 5) int and task ids (n,): returns (loc, scale), each (n, latent_dim).
 
     With config.condition_encoder False (ablation w/o C) the task ids are ignored."""
-    return _apply(params, config, MECVAE.encode, bodies_to_onehot(bodies), jnp.asarray(task_ids))
+    return _apply(params, config, MECVAE.encode, one_hot(bodies), jnp.asarray(task_ids))
 
 
 def decode_logits(params, latents, config: MECVAEConfig):
@@ -428,7 +411,7 @@ def elbo_terms(params, key, bodies, task_ids, config: MECVAEConfig):
     gradient and is left out."""
     model = MECVAE(config)
     variables = {"params": params}
-    onehot = bodies_to_onehot(bodies)
+    onehot = one_hot(bodies)
     task_ids = jnp.asarray(task_ids)
     q_loc, q_scale = model.apply(variables, onehot, task_ids, method=MECVAE.encode)
     p_loc, p_scale = model.apply(variables, task_ids, method=MECVAE.prior_dist)

@@ -49,8 +49,8 @@ from flax import linen as nn
 from flax import struct
 from jax.scipy.stats import norm
 
-from misco_jax.models.mecvae import (GRID, NUM_MATERIALS, NUM_VOXELS, ONEHOT_DIM, MLP, bodies_to_onehot,
-                                     make_optimizer, param_count)
+from misco_jax.bodies import one_hot
+from misco_jax.models.mecvae import GRID, NUM_MATERIALS, NUM_VOXELS, ONEHOT_DIM, MLP, make_optimizer, param_count
 
 
 @struct.dataclass
@@ -120,7 +120,7 @@ def prior(params, task_ids, config: MorphVAEConfig):
 
 def encode(params, bodies, config: MorphVAEConfig):
     """q(H | X) for bodies (n, 5, 5) int: (loc, scale), each (n, latent_dim). The task is not an input."""
-    return _apply(params, config, MorphVAE.encode, bodies_to_onehot(bodies))
+    return _apply(params, config, MorphVAE.encode, one_hot(bodies))
 
 
 def decode_logits(params, latents, config: MorphVAEConfig):
@@ -144,7 +144,7 @@ def elbo_terms(params, key, bodies, task_ids, config: MorphVAEConfig):
     kl = log_q - log_p (the code's Monte Carlo estimate), elbo = log_px - kl."""
     model = MorphVAE(config)
     variables = {"params": params}
-    onehot = bodies_to_onehot(bodies)
+    onehot = one_hot(bodies)
     q_loc, q_scale = model.apply(variables, onehot, method=MorphVAE.encode)
     p_loc, p_scale = model.apply(variables, jnp.asarray(task_ids), method=MorphVAE.prior_dist)
     h = q_loc + q_scale * jax.random.normal(key, q_loc.shape, jnp.float32)

@@ -6,8 +6,9 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from misco_jax.bodies import EMPTY, FIXED, H_ACT, RIGID, SOFT, V_ACT, has_actuator, is_connected
+
 VOXEL = 0.1
-EMPTY, RIGID, SOFT, H_ACT, V_ACT, FIXED = 0, 1, 2, 3, 4, 5
 
 # spring constants of EvoGym's ObjectCreator (evogym-model.md §1.6)
 K_RIGID = 3e8 / 3.5
@@ -240,28 +241,6 @@ def rigid_waves(items: np.ndarray) -> np.ndarray:
 # validation of user bodies (the boundary where bad input must be refused with a clear message)
 
 
-def is_connected(grid: np.ndarray) -> bool:
-    """EvoGym's is_connected: the non-empty cells form one 4-connected component (empty is not)."""
-    grid = np.asarray(grid)
-    cells = {(r, c) for r, c in zip(*np.nonzero(grid))}
-    if not cells:
-        return False
-    stack = [min(cells)]
-    seen = {stack[0]}
-    while stack:
-        r, c = stack.pop()
-        for nb in ((r - 1, c), (r + 1, c), (r, c - 1), (r, c + 1)):
-            if nb in cells and nb not in seen:
-                seen.add(nb)
-                stack.append(nb)
-    return len(seen) == len(cells)
-
-
-def has_actuator(grid: np.ndarray) -> bool:
-    grid = np.asarray(grid)
-    return bool(np.isin(grid, (H_ACT, V_ACT)).any())
-
-
 def as_body_grid(body, capacity: Sequence[int] = (5, 5), require_actuator: bool = True) -> np.ndarray:
     """Validate a robot body and return it as an int64 (H, W) array; raise ValueError naming the problem."""
     try:
@@ -306,23 +285,3 @@ def max_points(height: int, width: int) -> int:
 def max_edges(height: int, width: int) -> int:
     """Upper bound on the edge count: 6 per cell minus at least (cells - 1) shared sides."""
     return 5 * height * width + 1
-
-
-SAMPLER_WEIGHTS = (0.6, 0.2, 0.2, 0.2, 0.2)  # EvoGym's default (empty, rigid, soft, H-act, V-act)
-
-
-def sample_robot(rng: np.random.Generator, shape: Sequence[int] = (5, 5), weights=SAMPLER_WEIGHTS,
-                 max_tries: int = 100_000) -> np.ndarray:
-    """EvoGym's sample_robot rules: i.i.d. cells from `weights`, whole-grid rejection until the body is
-    connected and has an actuator (model §8). Uses a numpy Generator instead of Python's `random`."""
-    w = np.asarray(weights, dtype=np.float64)
-    if w.shape != (5,) or np.any(w < 0) or w[3] + w[4] <= 0 or w[1:].sum() <= 0:
-        raise ValueError("weights must be 5 non-negative numbers with a non-zero actuator and non-empty weight")
-    cum = np.cumsum(w / w.sum())
-    for _ in range(max_tries):
-        rho = rng.uniform(size=tuple(shape))
-        grid = np.searchsorted(cum, rho, side="left").astype(np.int64)  # first index with rho <= cumsum
-        grid = np.minimum(grid, 4)
-        if is_connected(grid) and has_actuator(grid):
-            return grid
-    raise RuntimeError(f"sample_robot found no valid body in {max_tries} draws")

@@ -8,7 +8,7 @@ from importlib import resources
 
 import numpy as np
 
-from misco_jax.sim.body import EMPTY, FIXED
+from misco_jax.bodies import EMPTY, FIXED, has_actuator
 
 WORLD_FILES = ("Walker-v0", "Climber-v0", "DownStepper-v0", "Carrier-v0", "Pusher-v0", "PlatformJumper-v0",
                "Flipper-v0", "Jumper-v0", "package", "peg")
@@ -89,6 +89,6 @@ def placed(obj: PlacedObject, name: str, x: int, y: int) -> PlacedObject:
 def sort_objects(objects: list[PlacedObject]) -> list[PlacedObject]:
     """EvoGym's load order: objects with an actuator (robots) by name, then the rest by name (§1.9)."""
     def is_robot(o: PlacedObject) -> bool:
-        return bool(np.isin(o.grid, (3, 4)).any())
+        return has_actuator(o.grid)
 
     return sorted(objects, key=lambda o: (not is_robot(o), o.name))
