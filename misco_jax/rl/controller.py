@@ -17,11 +17,12 @@ import os
 
 import numpy as np
 
+from misco_jax.envs.env import ACTION_HIGH, ACTION_LOW
 from misco_jax.io import atomic_write_bytes
+from misco_jax.rl.networks import mlp_forward
 from misco_jax.sim.numerics import with_x64
 
 FORMAT = "misco-jax-controller-v1"
-ACTION_LOW, ACTION_HIGH = 0.6, 1.6
 
 
 def export_controller(env, env_params, controller, body, *, obs_clip=10.0, obs_eps=1e-8) -> dict:
@@ -77,7 +78,7 @@ class LoadedController:
         if self.layers[0][0].shape[0] != self.obs_size:
             raise ValueError(f"{path}: actor_w0 has {self.layers[0][0].shape[0]} rows, obs_mean {self.obs_size}")
 
-    def _features(self, obs, layers) -> np.ndarray:
+    def _normalised(self, obs) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float64)
         if obs.shape != (self.obs_size,):
             raise ValueError(f"observation must have shape ({self.obs_size},) for this {self.task} controller, "
@@ -85,17 +86,14 @@ class LoadedController:
         if not np.all(np.isfinite(obs)):
             raise ValueError("observation contains NaN or inf")
         x = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + self.obs_eps), -self.obs_clip, self.obs_clip)
-        x = x.astype(np.float32)
-        for w, b in layers:
-            x = np.tanh(x @ w + b)
-        return x
+        return x.astype(np.float32)
 
     def policy_mean(self, obs) -> np.ndarray:
         """The raw Gaussian mean (before EvoGym's +1 and clip)."""
-        return self._features(obs, self.layers) @ self.mean_w + self.mean_b
+        return mlp_forward(self.layers, self.mean_w, self.mean_b, self._normalised(obs), np)
 
     def value(self, obs) -> float:
-        return float((self._features(obs, self.critic) @ self.value_w + self.value_b)[0])
+        return float(mlp_forward(self.critic, self.value_w, self.value_b, self._normalised(obs), np)[0])
 
     def __call__(self, obs) -> np.ndarray:
         return np.clip(self.policy_mean(obs).astype(np.float64) + 1.0, ACTION_LOW, ACTION_HIGH)
@@ -130,10 +128,8 @@ def actor_action(actor: dict, obs):
     import jax.numpy as jnp
 
     x = jnp.clip((obs - actor["obs_mean"]) / actor["obs_scale"], -actor["obs_clip"], actor["obs_clip"])
-    x = x.astype(jnp.float32)
-    for w, b in actor["layers"]:
-        x = jnp.tanh(x @ w + b)
-    a = jnp.clip((x @ actor["mean_w"] + actor["mean_b"]).astype(obs.dtype) + 1.0, ACTION_LOW, ACTION_HIGH)
+    mean = mlp_forward(actor["layers"], actor["mean_w"], actor["mean_b"], x.astype(jnp.float32))
+    a = jnp.clip(mean.astype(obs.dtype) + 1.0, ACTION_LOW, ACTION_HIGH)
     return jnp.where(actor["action_live"], a, 1.0)
 
 

@@ -80,18 +80,24 @@ def init_policy(key, obs_mask, action_mask, hidden_sizes=(64, 64)) -> dict:
     }
 
 
-def _trunk(layers, x):
-    for layer in layers:
-        x = jnp.tanh(x @ layer["w"] + layer["b"])
-    return x
+def mlp_forward(layers, head_w, head_b, x, xp=jnp):
+    """tanh hidden layers [(w, b), ...], then a linear head: the one forward pass of the actor (and the
+    critic), in jax.numpy for training and the in-graph actor, in numpy (xp=np) for the exported controller."""
+    for w, b in layers:
+        x = xp.tanh(x @ w + b)
+    return x @ head_w + head_b
+
+
+def _pairs(layers):
+    return [(layer["w"], layer["b"]) for layer in layers]
 
 
 def action_mean(params, obs) -> jnp.ndarray:
-    return _trunk(params["actor"], obs) @ params["mean"]["w"] + params["mean"]["b"]
+    return mlp_forward(_pairs(params["actor"]), params["mean"]["w"], params["mean"]["b"], obs)
 
 
 def value(params, obs) -> jnp.ndarray:
-    return (_trunk(params["critic"], obs) @ params["value"]["w"] + params["value"]["b"])[..., 0]
+    return mlp_forward(_pairs(params["critic"]), params["value"]["w"], params["value"]["b"], obs)[..., 0]
 
 
 def log_prob(mean, log_std, action, action_mask) -> jnp.ndarray:
