@@ -106,6 +106,29 @@ def sample_robot(rng: np.random.Generator, shape: Sequence[int] = SHAPE, weights
     raise RuntimeError(f"sample_robot found no valid body in {max_tries} draws")
 
 
+def draw_unique(draw, count: int, seen: set, *, max_tries: int = 100_000, exhausted: str = "raise",
+                shape: Sequence[int] = SHAPE) -> np.ndarray:
+    """Up to `count` bodies from draw() (a valid body, or None for a failed draw) whose hashes are not in
+    `seen`, in draw order; `seen` gains them. After `max_tries` draws it raises (exhausted="raise") or
+    returns what it found ("stop"), so a crowded design space can never hang a run. Returns (n, H, W)."""
+    out = []
+    for _ in range(max_tries):
+        if len(out) >= count:
+            break
+        body = draw()
+        if body is None:
+            continue
+        body = np.asarray(body, np.int64)
+        h = body_hash(body)
+        if h not in seen:
+            seen.add(h)
+            out.append(body)
+    if len(out) < count and exhausted == "raise":
+        raise RuntimeError(f"found only {len(out)} of {count} new valid bodies in {max_tries} draws; the "
+                           "design space is exhausted")
+    return np.stack(out) if out else np.zeros((0,) + tuple(shape), np.int64)
+
+
 def mutate(parent, rng: np.random.Generator, rate: float = 0.1, attempts: int = 50):
     """EvoGym's mutate: a valid child, or None after `attempts` rounds (mutations accumulate across rounds)."""
     child = np.array(parent, np.int64)

@@ -145,22 +145,6 @@ def numpy_rng(key) -> np.random.Generator:
     return np.random.default_rng(np.asarray(key).astype(np.uint64))
 
 
-def sample_unique(draw: Callable[[], np.ndarray], count: int, seen: set, *, max_tries: int = 100_000) -> np.ndarray:
-    """`count` bodies from draw() (each valid) whose hashes are not in `seen`; adds them to `seen`."""
-    out = []
-    for _ in range(max_tries):
-        if len(out) == count:
-            break
-        body = np.asarray(draw(), np.int64)
-        h = body_hash(body)
-        if h not in seen:
-            seen.add(h)
-            out.append(body)
-    if len(out) < count:
-        raise RuntimeError(f"found only {len(out)} of {count} new valid bodies in {max_tries} draws")
-    return np.stack(out) if out else np.zeros((0, 5, 5), np.int64)
-
-
 def pool_hashes(pool, task: int) -> set:
     """Hashes of every body already evaluated for one task."""
     n = int(pool.count[task])

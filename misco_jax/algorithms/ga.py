@@ -26,9 +26,9 @@ import numpy as np
 from flax import struct
 
 from misco_jax.algorithms import base
-from misco_jax.algorithms.base import LoopConfig, Proposal, numpy_rng, pool_hashes, sample_unique
+from misco_jax.algorithms.base import LoopConfig, Proposal, numpy_rng, pool_hashes
 from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, ranking_fitness
-from misco_jax.bodies import body_hash, mutate, sample_robot
+from misco_jax.bodies import draw_unique, mutate, sample_robot
 
 @dataclasses.dataclass(frozen=True)
 class Config(LoopConfig):
@@ -90,7 +90,7 @@ class Algorithm(base.Algorithm):
             rng = numpy_rng(jax.random.fold_in(k_ask, t))
             seen = pool_hashes(state.pool, t)
             if count == 0:
-                bodies = sample_unique(lambda: sample_robot(rng), min(config.pop_size, config.budget), seen)
+                bodies = draw_unique(lambda: sample_robot(rng), min(config.pop_size, config.budget), seen)
                 proposals[task] = Proposal(bodies, stats={"initial_random": len(bodies)})  # by design, not a fallback
                 continue
             parents = np.asarray(state.pool.bodies[t])[np.asarray(state.survivors[t, :int(state.n_survivors[t])])]
@@ -101,17 +101,15 @@ class Algorithm(base.Algorithm):
 
     def _children(self, parents, n_children, seen, rng):
         config, children, fallback = self.config, [], 0
+        def child():
+            return mutate(parents[rng.integers(len(parents))], rng, config.mutation_rate, config.mutation_attempts)
+
         for _ in range(n_children):
-            for _ in range(config.max_child_tries):
-                child = mutate(parents[rng.integers(len(parents))], rng, config.mutation_rate,
-                               config.mutation_attempts)
-                if child is not None and body_hash(child) not in seen:
-                    break
-            else:  # the neighbourhood of the survivors is exhausted: a fresh random body instead
-                child = sample_unique(lambda: sample_robot(rng), 1, set(seen))[0]
+            found = draw_unique(child, 1, seen, max_tries=config.max_child_tries, exhausted="stop")
+            if not len(found):  # the neighbourhood of the survivors is exhausted: a fresh random body instead
+                found = draw_unique(lambda: sample_robot(rng), 1, seen)
                 fallback += 1
-            seen.add(body_hash(child))
-            children.append(child)
+            children.append(found[0])
         return np.stack(children) if children else np.zeros((0, 5, 5), np.int64), fallback
 
     def tell(self, state: GAState, proposals: dict, fitness: dict):

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from misco_jax.bodies import body_hash, is_valid, sample_robot
+from misco_jax.bodies import body_hash, draw_unique, is_valid, sample_robot
 
 
 def propose(draw, count: int, rng: np.random.Generator, *, max_draws: int = 400, seen=None,
@@ -30,16 +30,8 @@ def propose(draw, count: int, rng: np.random.Generator, *, max_draws: int = 400,
             if drawn >= max_draws:
                 break
     from_model = len(accepted)
-    tries = 0
-    while len(accepted) < count:
-        body = sample_robot(rng, shape)
-        h = body_hash(body)
-        tries += 1
-        if h not in hashes:
-            hashes.add(h)
-            accepted.append(np.asarray(body, np.int64))
-        elif tries > 100_000:
-            raise RuntimeError("could not find enough unique random bodies; the design space is exhausted")
+    # EvoGym's random sampler fills the shortfall (valid and unique too)
+    accepted.extend(draw_unique(lambda: sample_robot(rng, shape), count - from_model, hashes, shape=shape))
     stats = {"drawn": drawn, "from_model": from_model, "from_random": count - from_model,
              "accepted_fraction": from_model / max(drawn, 1)}
     return np.stack(accepted), stats

@@ -51,7 +51,7 @@ from misco_jax.algorithms import base
 from misco_jax.algorithms.base import Proposal, numpy_rng, pool_hashes
 from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, ranking_fitness, real_entries
 from misco_jax.algorithms.propose import propose
-from misco_jax.bodies import body_hash, mutate, one_hot
+from misco_jax.bodies import body_hash, draw_unique, mutate, one_hot
 from misco_jax.models import robogan as gan
 
 NAME = "robogan"
@@ -186,18 +186,8 @@ def ga_children(parents: np.ndarray, count: int, rng: np.random.Generator, seen:
                 attempts: int = 50, max_tries: int = 1000) -> np.ndarray:
     """Up to `count` new mutated children (n, 5, 5) of parents drawn uniformly from `parents`; hashes not
     in `seen` (which gains them). At most `max_tries` parents are tried, so a crowded elite cannot hang."""
-    out = []
-    for _ in range(max_tries):
-        if len(out) >= count:
-            break
-        child = mutate(parents[rng.integers(len(parents))], rng, rate, attempts)
-        if child is None:
-            continue
-        h = body_hash(child)
-        if h not in seen:
-            seen.add(h)
-            out.append(child)
-    return np.stack(out) if out else np.zeros((0,) + parents.shape[1:], np.int64)
+    return draw_unique(lambda: mutate(parents[rng.integers(len(parents))], rng, rate, attempts), count, seen,
+                       max_tries=max_tries, exhausted="stop", shape=parents.shape[1:])
 
 
 # ------------------------------------------------------------------------------------------- the contract
