@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from misco_jax.algorithms.base import Evaluation, failed_members, run_generation
-from misco_jax.algorithms.pool import ab_select, ranking_fitness, real_entries
+from misco_jax.algorithms.pool import ab_select, rank_order, real_entries
 from misco_jax.algorithms.robogan import elite_indices
 from misco_jax.models import umda
 from misco_jax.runs import Run, build_config
@@ -33,7 +33,7 @@ def test_selection_never_picks_a_failure_while_a_real_one_exists():
     fitness = jnp.array([-3.0, jnp.nan, -5.0, -1.0, jnp.nan, -2.0, 0.0, 0.0])
     count = 6
     assert real_entries(fitness, count).tolist() == [True, False, True, True, False, True, False, False]
-    assert np.argsort(-ranking_fitness(np.asarray(fitness[:count])), kind="stable").tolist()[-2:] == [1, 4]
+    assert rank_order(np.asarray(fitness[:count])).tolist() == [3, 5, 0, 2, 1, 4]  # failures last
     for elites in (True, False):
         idx, mask = ab_select(jax.random.PRNGKey(0), fitness, count, max_batch=4, max_elites=2, elites=elites,
                               tau=1.5, paper_alpha=False, slots=4)

@@ -27,7 +27,7 @@ from flax import struct
 
 from misco_jax.algorithms import base
 from misco_jax.algorithms.base import LoopConfig, Proposal, numpy_rng, pool_hashes
-from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, ranking_fitness
+from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, rank_order
 from misco_jax.bodies import draw_unique, mutate, sample_robot
 
 @dataclasses.dataclass(frozen=True)
@@ -124,7 +124,7 @@ class Algorithm(base.Algorithm):
             # survivors first, then this generation's children, ranked stably as Python's sorted() does
             population = np.concatenate([survivors[t, :n_surv[t]], np.arange(start, count)])
             fit = np.asarray(pool.fitness[t])[population]
-            ranked = population[np.argsort(-ranking_fitness(fit), kind="stable")]
+            ranked = population[rank_order(fit)]
             n_real = int(np.isfinite(fit).sum())  # a failed training survives only if nothing real is left
             k = min(num_survivors(count, config), n_real if n_real else len(ranked))
             survivors[t, :k], n_surv[t] = ranked[:k], k

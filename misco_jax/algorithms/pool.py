@@ -32,10 +32,15 @@ def real_entries(fitness, count):
     return (xp.arange(fitness.shape[0]) < count) & xp.isfinite(fitness)
 
 
-def ranking_fitness(fitness):
-    """Fitness to rank by: a failed evaluation (NaN) ranks below every real one (-inf)."""
+def rank_order(fitness, real=None):
+    """Indices of `fitness` (N,), fittest first, ties in index order (a stable sort): the one top-k of the
+    pool (elites, survivors, positives). Entries that are not `real` (default: not finite, a failed
+    training) come after every real one, in index order, so a pool's failures (index < count) precede its
+    padding. numpy in, numpy out; jax in, jax out."""
     xp = np if isinstance(fitness, np.ndarray) else jnp
-    return xp.where(xp.isfinite(fitness), fitness, -xp.inf)
+    real = xp.isfinite(fitness) if real is None else real
+    key = xp.where(real, -fitness, xp.inf)
+    return np.argsort(key, kind="stable") if xp is np else jnp.argsort(key, stable=True)
 
 
 @with_x64
@@ -89,7 +94,7 @@ def ab_select(key, fitness, count, *, max_batch: int, max_elites: int, elites, t
     n, n_elite = batch_sizes(jnp.sum(valid, dtype=jnp.asarray(count).dtype), max_batch, max_elites, elites)
     n_elite = jnp.where(paper_alpha, jnp.where(elites, jnp.floor(0.7 * n).astype(n.dtype), 0), n_elite)
     scale = jnp.where(paper_alpha, 1.0, tau)
-    ranked = jnp.argsort(jnp.where(valid, -fitness, jnp.inf), stable=True)
+    ranked = rank_order(fitness, valid)
     logits = jnp.where(valid, scale * fitness, -jnp.inf)
     drawn = jax.random.categorical(key, logits, shape=(slots,))
     slot = jnp.arange(slots)

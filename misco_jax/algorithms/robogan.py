@@ -49,7 +49,7 @@ from flax import struct
 from misco_jax import tracing
 from misco_jax.algorithms import base
 from misco_jax.algorithms.base import Proposal, numpy_rng, pool_hashes
-from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, ranking_fitness, real_entries
+from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, rank_order, real_entries
 from misco_jax.algorithms.propose import propose
 from misco_jax.bodies import body_hash, draw_unique, mutate, one_hot
 from misco_jax.models import robogan as gan
@@ -125,8 +125,7 @@ def elite_indices(fitness, count, k: int):
     """(indices (k,) of the k fittest pool entries, best first; how many of them are real: at most k, and
     never a failed training, NaN, which ranks after every real entry)."""
     valid = real_entries(fitness, count)
-    ranked = jnp.argsort(jnp.where(valid, -fitness, jnp.inf), stable=True)
-    return ranked[:k], jnp.minimum(k, jnp.sum(valid, dtype=jnp.asarray(count).dtype))
+    return rank_order(fitness, valid)[:k], jnp.minimum(k, jnp.sum(valid, dtype=jnp.asarray(count).dtype))
 
 
 class Programs:
@@ -243,7 +242,7 @@ class Algorithm(base.Algorithm):
             n = int(pool.count[t])
             fit = np.asarray(pool.fitness[t, :n])
             n_real = int(np.isfinite(fit).sum())  # failed trainings are parents only if nothing real exists
-            elite = np.argsort(-ranking_fitness(fit), kind="stable")[:min(config.num_positives, n_real or n)]
+            elite = rank_order(fit)[:min(config.num_positives, n_real or n)]
             children = ga_children(np.asarray(pool.bodies[t, elite], np.int64), n_children,
                                    numpy_rng(jax.random.fold_in(k_ga, t)), pool_hashes(pool, t),
                                    rate=config.mutation_rate, attempts=config.mutation_attempts,
