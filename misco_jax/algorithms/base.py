@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from misco_jax.bodies import body_hash
+from misco_jax.bodies import SHAPE, body_hash
 from misco_jax.rl.config import PPOConfig
 from misco_jax.sim.numerics import with_x64
 
@@ -240,7 +240,7 @@ def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None):
                     where.append((m, int(i)))
                     bodies.append(props[task].bodies[i])
         wheres[task] = where
-        task_bodies[task] = np.stack(bodies) if bodies else np.zeros((0, 5, 5), np.int64)
+        task_bodies[task] = np.stack(bodies) if bodies else np.zeros((0,) + SHAPE, np.int64)
     evaluated = {}
     for task in tasks:
         t0 = time.perf_counter()

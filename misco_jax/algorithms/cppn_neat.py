@@ -57,9 +57,8 @@ from neat.reporting import ReporterSet
 from misco_jax.algorithms import base
 from misco_jax.algorithms.base import LoopConfig, Proposal, pool_hashes
 from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool
-from misco_jax.bodies import body_hash, is_valid
+from misco_jax.bodies import SHAPE, body_hash, is_valid
 
-SHAPE = (5, 5)
 
 
 @dataclasses.dataclass(frozen=True)

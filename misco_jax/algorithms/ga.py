@@ -28,7 +28,7 @@ from flax import struct
 from misco_jax.algorithms import base
 from misco_jax.algorithms.base import LoopConfig, Proposal, numpy_rng, pool_hashes
 from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, rank_order
-from misco_jax.bodies import draw_unique, mutate, sample_robot
+from misco_jax.bodies import SHAPE, draw_unique, mutate, sample_robot
 
 @dataclasses.dataclass(frozen=True)
 class Config(LoopConfig):
@@ -110,7 +110,7 @@ class Algorithm(base.Algorithm):
                 found = draw_unique(lambda: sample_robot(rng), 1, seen)
                 fallback += 1
             children.append(found[0])
-        return np.stack(children) if children else np.zeros((0, 5, 5), np.int64), fallback
+        return np.stack(children) if children else np.zeros((0,) + SHAPE, np.int64), fallback
 
     def tell(self, state: GAState, proposals: dict, fitness: dict):
         config, generation = self.config, int(state.generation)

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from misco_jax.bodies import SHAPE
 from misco_jax.sim.numerics import with_x64
 
 
@@ -44,7 +45,7 @@ def rank_order(fitness, real=None):
 
 
 @with_x64
-def empty_pool(num_tasks: int, capacity: int, shape=(5, 5)) -> Pool:
+def empty_pool(num_tasks: int, capacity: int, shape=SHAPE) -> Pool:
     return Pool(bodies=jnp.zeros((num_tasks, capacity) + tuple(shape), jnp.int8),
                 fitness=jnp.zeros((num_tasks, capacity), jnp.float64),
                 generation=jnp.full((num_tasks, capacity), -1, jnp.int32),

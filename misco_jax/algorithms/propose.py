@@ -3,11 +3,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from misco_jax.bodies import body_hash, draw_unique, is_valid, sample_robot
+from misco_jax.bodies import SHAPE, body_hash, draw_unique, is_valid, sample_robot
 
 
 def propose(draw, count: int, rng: np.random.Generator, *, max_draws: int = 400, seen=None,
-            shape=(5, 5)) -> tuple[np.ndarray, dict]:
+            shape=SHAPE) -> tuple[np.ndarray, dict]:
     """Up to `count` valid bodies, unique among themselves (and not in `seen`, if given).
 
     draw(i) returns the i-th batch of candidate bodies (B, H, W) from the model. Batches are drawn

@@ -51,7 +51,7 @@ from misco_jax.algorithms import base
 from misco_jax.algorithms.base import Proposal, numpy_rng, pool_hashes
 from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, rank_order, real_entries
 from misco_jax.algorithms.propose import propose
-from misco_jax.bodies import body_hash, draw_unique, mutate, one_hot
+from misco_jax.bodies import SHAPE, body_hash, draw_unique, mutate, one_hot
 from misco_jax.models import robogan as gan
 
 NAME = "robogan"
@@ -201,7 +201,7 @@ class Algorithm(base.Algorithm):
         params, opt_state = progs.init(k_model)
         n_tasks = len(config.tasks)
         return State(params=params, opt_state=opt_state,
-                     pending=jnp.zeros((n_tasks, config.pop_size, 5, 5), jnp.int8),
+                     pending=jnp.zeros((n_tasks, config.pop_size) + SHAPE, jnp.int8),
                      pending_count=jnp.zeros(n_tasks, jnp.int32),
                      pool=empty_pool(n_tasks, config.budget), key=key, generation=jnp.int32(0))
 
