@@ -7,7 +7,7 @@ import time
 
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
-from misco_jax.algorithms.misco import GROUPS
+from misco_jax.algorithms.eda import GROUPS
 from misco_jax.runs import (PRESET_TASKS, PRESETS, Run, RunError, add_algorithm_flags, algorithm_flags, build_config,
                             default_out, print_summary)
 from misco_jax.runtime import configure_command_line

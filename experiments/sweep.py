@@ -23,8 +23,8 @@ import jax
 
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
-from misco_jax.algorithms.misco import GROUPS
-from misco_jax.runs import (PRESETS, Run, RunError, add_algorithm_flags, algorithm_flags, build_config, method_label,
+from misco_jax.algorithms.eda import GROUPS
+from misco_jax.runs import (PRESETS, Run, RunError, add_algorithm_flags, algorithm_flags, build_config, changed_flags,
                             print_summary)
 from misco_jax.runtime import configure_command_line
 from misco_jax.sharding import population_mesh
@@ -53,9 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
 def run_name(config, group: str, seed: int) -> str:
     """The run directory's name: algorithm, then the algorithm flags it set away from their defaults (only
     flags its config has), group, seed; e.g. misco-a-selection-paper-g1-seed0."""
-    label = method_label(config.algo, dataclasses.asdict(config))
-    flags = label[len(config.algo):].strip(" []")
-    suffix = "".join("-" + part.replace("=", "-") for part in flags.split(", ") if part)
+    suffix = "".join(f"-{k}-{v}" for k, v in changed_flags(dataclasses.asdict(config)).items())
     return f"{config.algo}{suffix}-{group}-seed{seed}"
 
 

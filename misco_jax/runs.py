@@ -18,7 +18,7 @@ import numpy as np
 import misco_jax
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.misco import ALGOS as MISCO_ALGOS
-from misco_jax.algorithms.misco import GROUPS
+from misco_jax.algorithms.eda import GROUPS
 from misco_jax.envs.tasks import TASKS
 from misco_jax.io import atomic_write_bytes, atomic_write_json
 from misco_jax.rl.config import PPOConfig
@@ -63,12 +63,17 @@ def algorithm_flags(args) -> dict:
     return {name: getattr(args, name) for name in ALGORITHM_FLAG_CHOICES}
 
 
+def changed_flags(config: dict) -> dict:
+    """The algorithm flags a config (as a dict) sets away from their defaults, by CLI name (e.g. nca-update)."""
+    return {k.replace("_", "-"): config[k] for k, default in ALGORITHM_FLAGS.items()
+            if k in config and config[k] != default}
+
+
 def method_label(algo: str, config: dict) -> str:
     """The method a run belongs to: its algorithm, plus every algorithm flag it set away from the default,
     e.g. "misco-a [selection=paper]"."""
-    changed = [f"{k.replace('_', '-')}={config[k]}" for k, default in ALGORITHM_FLAGS.items()
-               if k in config and config[k] != default]
-    return f"{algo} [{', '.join(changed)}]" if changed else algo
+    changed = changed_flags(config)
+    return f"{algo} [{', '.join(f'{k}={v}' for k, v in changed.items())}]" if changed else algo
 
 
 def parse_tasks(text: str) -> tuple[str, ...]:

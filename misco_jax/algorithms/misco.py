@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from misco_jax.algorithms.base import ppo_evaluate, run_generation
-from misco_jax.algorithms.eda import GROUPS, EDAConfig, EDAState, ModelEDA, programs_for
+from misco_jax.algorithms.eda import EDAConfig, EDAState, ModelEDA, programs_for
 from misco_jax.algorithms.pool import empty_pool
 from misco_jax.models import mecvae, umda
 
