@@ -62,15 +62,13 @@ def test_vmap_equals_one_at_a_time(env, bodies):
 
 
 def test_contact_buffer_tiers_change_speed_not_results(env, bodies):
-    """The fast contact buffers fall back to full capacity for a whole batch when any env overflows
-    them, and full capacity to the last tier (every candidate, a wider terrain window); no fast tier,
-    a fast tier and full buffers that nearly always overflow, and the default give the same bits, also
-    under a nested vmap (the population x envs layout of PPO)."""
+    """The envs of a batch that overflow the first tier's contact buffers run again in the last tier
+    (every candidate, a wider terrain window): buffers large enough never to overflow, buffers that
+    nearly always do, and the default give the same bits, also under a nested vmap (the population x
+    envs layout of PPO)."""
     params = env.make_batch_params(bodies[:8])
     want = _rollout(env, params, 30, batched=True)
-    # no fast tier; a fast tier and full buffers that nearly always overflow (fast -> full -> last tier)
-    for capacity in (Capacity(fast_pairs=192, fast_contacts=48), Capacity(fast_pairs=4, fast_contacts=1, pairs=8,
-                                                                          contacts=2)):
+    for capacity in (Capacity(pairs=192, contacts=64), Capacity(pairs=4, contacts=1)):
         other = misco_jax.make(TASK, capacity=capacity)
         for got, ref in zip(_rollout(other, other.make_batch_params(bodies[:8]), 30, batched=True), want):
             np.testing.assert_array_equal(got, ref)
