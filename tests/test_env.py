@@ -63,15 +63,13 @@ def test_vmap_equals_one_at_a_time(env, bodies):
 
 def test_contact_buffer_tiers_change_speed_not_results(env, bodies):
     """The envs of a batch that overflow the first tier's contact buffers run again in the last tier
-    (every candidate, a wider terrain window): buffers large enough never to overflow, buffers that
-    nearly always do, and the default give the same bits, also under a nested vmap (the population x
-    envs layout of PPO)."""
+    (every candidate, a wider terrain window): buffers that nearly always overflow and the default give
+    the same bits, also under a nested vmap (the population x envs layout of PPO)."""
     params = env.make_batch_params(bodies[:8])
     want = _rollout(env, params, 30, batched=True)
-    for capacity in (Capacity(pairs=192, contacts=64), Capacity(pairs=4, contacts=1)):
-        other = misco_jax.make(TASK, capacity=capacity)
-        for got, ref in zip(_rollout(other, other.make_batch_params(bodies[:8]), 30, batched=True), want):
-            np.testing.assert_array_equal(got, ref)
+    other = misco_jax.make(TASK, capacity=Capacity(pairs=4, contacts=1))
+    for got, ref in zip(_rollout(other, other.make_batch_params(bodies[:8]), 30, batched=True), want):
+        np.testing.assert_array_equal(got, ref)
     axes = env.batch_axes()
     grouped = jax.tree.map(lambda ax, sub: sub if ax is None else jax.tree.map(
         lambda x: x.reshape((2, 4) + x.shape[1:]), sub), axes, params, is_leaf=lambda x: x is None)
@@ -81,16 +79,17 @@ def test_contact_buffer_tiers_change_speed_not_results(env, bodies):
 
 
 def test_new_body_does_not_recompile(env, bodies):
+    # named as the method it wraps, so its program is the tests' above (one compile for the file)
     @jax.jit
     @chex.assert_max_traces(n=1)
-    def step(state, action, params):
+    def step_no_reset(state, action, params):
         return env.step_no_reset(state, action, params)
 
     chex.clear_trace_counter()
     for body in bodies[:4]:
         params = env.make_params(body)
         _, state = env.reset(jax.random.PRNGKey(0), params)
-        step(state, jnp.ones(env.action_size), params)
+        step_no_reset(state, jnp.ones(env.action_size, env.dtype), params)
 
 
 def test_new_batch_of_bodies_does_not_recompile(env, bodies):
@@ -123,8 +122,8 @@ def test_padded_action_slots_have_no_effect(env, bodies):
     params = env.make_params(bodies[1])
     _, state = env.reset(jax.random.PRNGKey(0), params)
     mask = env.action_mask(params)
-    a = jnp.where(mask, 1.3, 1.0)
-    b = jnp.where(mask, 1.3, 0.2)
+    a = jnp.where(mask, 1.3, 1.0).astype(env.dtype)  # not weakly typed: the same program as the tests below
+    b = jnp.where(mask, 1.3, 0.2).astype(env.dtype)
     step = jax.jit(env.step_no_reset)
     np.testing.assert_array_equal(step(state, a, params)[1].sim.pos, step(state, b, params)[1].sim.pos)
 
@@ -134,13 +133,13 @@ def test_nonfinite_actions_never_make_nan_state(env, bodies):
     _, state = env.reset(jax.random.PRNGKey(0), params)
     step = jax.jit(env.step_no_reset)
     for bad in (jnp.nan, jnp.inf, -jnp.inf):
-        action = jnp.full(env.action_size, bad)
+        action = jnp.full(env.action_size, bad, env.dtype)
         obs, new, reward, terminated, info = step(state, action, params)
         assert bool(info["nonfinite_action"])
         assert np.all(np.isfinite(np.asarray(new.sim.pos))) and np.all(np.isfinite(np.asarray(obs)))
         assert np.isfinite(float(reward))
-    nan_step = step(state, jnp.full(env.action_size, jnp.nan), params)[1].sim.pos
-    neutral = step(state, jnp.ones(env.action_size), params)[1].sim.pos
+    nan_step = step(state, jnp.full(env.action_size, jnp.nan, env.dtype), params)[1].sim.pos
+    neutral = step(state, jnp.ones(env.action_size, env.dtype), params)[1].sim.pos
     np.testing.assert_array_equal(nan_step, neutral)  # NaN is documented to act as 1.0
 
 

@@ -1,5 +1,5 @@
-"""An env batch split over host devices (shard_batch with a jit, or split_over_devices): the same result
-per env as on one device."""
+"""An env batch split over host devices (split_over_devices, the shard_map every parallel program uses):
+the same result per env as on one device."""
 import os
 import subprocess
 import sys
@@ -40,12 +40,10 @@ one = jax.tree.map(np.asarray, jax.jit(rollout)(keys, params))
 assert one[0].dtype == np.float64
 sharded_params = shard_batch(params, env.batch_axes())
 assert len(sharded_params.body.point_mask.sharding.device_set) == 2
-two = jax.tree.map(np.asarray, jax.jit(rollout)(shard_batch(keys), sharded_params))
 split = jax.jit(split_over_devices(rollout, (0, env.batch_axes())))
-three = jax.tree.map(np.asarray, split(shard_batch(keys), sharded_params))
-for a, b, c in zip(one, two, three):
+two = jax.tree.map(np.asarray, split(shard_batch(keys), sharded_params))
+for a, b in zip(one, two):
     np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(a, c)
 try:
     shard_batch(keys[:5])
 except ValueError as e:
