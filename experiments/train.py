@@ -117,8 +117,8 @@ def main(argv=None) -> list[dict]:
             "contact_overflow": bool(metrics["contact_overflow"][i]), "train_seconds": seconds,
         })
         if results[-1]["contact_overflow"]:
-            print(f"warning: body {bi} seed {seed}: a cell box outgrew the contact window during training; raise "
-                  "Capacity(window=...) for exact physics", file=sys.stderr)
+            print(f"warning: body {bi} seed {seed}: a contact buffer overflowed during training; raise "
+                  "Capacity(contacts=...) for exact physics", file=sys.stderr)
     atomic_write_json(os.path.join(args.out, "results.json"), results)
     for r in results:
         print(f"body {r['controller']}: fitness {r['fitness']:.4f}, final_return {r['final_return']:.4f}",

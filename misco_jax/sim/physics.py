@@ -311,23 +311,19 @@ def _batched_narrow_phase(candidates, ids, corners, cells, sides, vel, *, n_dd: 
     return jax.vmap(lambda *a: _narrow_phase_jit(*a, **kw)[:2])(candidates, ids, corners, cells, sides, vel)
 
 
-def _tiered_narrow_phase(static: dict, buffers: tuple, last_win: int):
-    """The narrow phase over a leading batch axis, in up to two tiers: every env at the `buffers`
-    sizes (pairs, contacts); then, only if some env of the batch overflowed them (or a cell outgrew the
-    terrain window), the envs that did, `LAST_TIER_ENVS` at a time, with buffers that hold every
-    candidate pair and every corner of them, over a wider terrain window. A buffer can therefore never
-    overflow, and the last tier's memory does not grow with the batch. Where the first tier sufficed,
-    the last gives the same bits: the kept entries and their order do not depend on the sizes, and
-    empty slots add exact zeros.
+def _tiered_narrow_phase(static: dict, fast: tuple, full: tuple, last_win: int):
+    """The narrow phase over a leading batch axis, in up to three tiers, each run only when some env of
+    the batch needs it: every env at the `fast` buffer sizes; if some env overflowed them (or a cell
+    outgrew the terrain window), every env at the `full` sizes; then the envs that still overflowed,
+    `LAST_TIER_ENVS` at a time, with buffers that hold every candidate pair and every corner of them,
+    over a wider terrain window. A buffer can therefore never overflow, and the last tier's memory does
+    not grow with the batch. Where a smaller tier sufficed, a larger one gives the same bits: the kept
+    entries and their order do not depend on the sizes, and empty slots add exact zeros.
 
-    Two tiers, not more: each is a copy of the narrow phase in every program with a simulator step,
-    and on XLA-CPU a copy costs about 2 s of a step's 6-10 s compile. The first tier overflows in a
-    few substeps in 10^4 per env (benchmarks/contact_hunt.py), so a middle tier at larger buffers
-    saved no measurable run time (DEVELOPERS.md, "Contact in two tiers").
-
-    The batch-wide test makes the last tier a real branch: a vmapped `lax.cond` or `while_loop` would
-    run or carry it every substep. A new vmap axis is folded into the batch axis, so nested vmaps
+    The batch-wide test makes each further pass a real branch: a vmapped `lax.cond` or `while_loop`
+    would run or carry it every substep. A new vmap axis is folded into the batch axis, so nested vmaps
     (population x envs) share one test."""
+    win = static["win"]
 
     @custom_batching.custom_vmap
     def run(dd_mask, ds_mask, sid, window_spill, lo, hi, surf, occ, t_lo, t_hi, cell_corners, all_cells,
@@ -336,6 +332,7 @@ def _tiered_narrow_phase(static: dict, buffers: tuple, last_win: int):
             return _batched_narrow_phase(candidates, ids, corners, cells, sides, vel, n_dd=static["n_dd"],
                                          win=window, cr=static["cr"], pairs=pairs, contacts=contacts)
 
+        candidates = jnp.concatenate([dd_mask, ds_mask], axis=1)
         per_env = (cell_corners, all_cells, all_sides, fd_vel)
 
         def last_tier(contact, spilled):
@@ -359,10 +356,16 @@ def _tiered_narrow_phase(static: dict, buffers: tuple, last_win: int):
                                                    (contact, spilled, jnp.zeros_like(spilled)))
             return contact, spill
 
-        candidates = jnp.concatenate([dd_mask, ds_mask], axis=1)
-        contact, spilled = narrow(candidates, sid, static["win"], *buffers, *per_env)
+        def second():
+            contact, spilled = narrow(candidates, sid, win, *full, *per_env)
+            spilled = spilled | window_spill
+            return jax.lax.cond(jnp.any(spilled), last_tier, lambda c, s: (c, s), contact, spilled)
+
+        if fast == full:
+            return second()
+        contact, spilled = narrow(candidates, sid, win, *fast, *per_env)
         spilled = spilled | window_spill
-        return jax.lax.cond(jnp.any(spilled), last_tier, lambda c, s: (c, s), contact, spilled)
+        return jax.lax.cond(jnp.any(spilled), second, lambda: (contact, spilled))
 
     @run.def_vmap
     def _fold(axis_size, in_batched, *arrays):
@@ -409,9 +412,11 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     ds_mask, sid, window_spill = window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"],
                                                    capacity.window)
     static = dict(n_dd=c["dd_mask"].shape[0], win=capacity.window, cr=capacity.cells)
+    full = (capacity.pairs, capacity.contacts)
+    fast = (min(capacity.fast_pairs, capacity.pairs), min(capacity.fast_contacts, capacity.contacts))
     arrays = (c["dd_mask"], ds_mask, sid, window_spill, c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"],
               c["t_hi"], c["cell_corners"], c["all_cells"], c["all_sides"], fd_vel)
-    run = _tiered_narrow_phase(static, (capacity.pairs, capacity.contacts), exhaustive_window(capacity))
+    run = _tiered_narrow_phase(static, fast, full, exhaustive_window(capacity))
     contact, spilled = run(*[a[None] for a in arrays])
     return contact[0], c["overlap"], spilled[0]
 

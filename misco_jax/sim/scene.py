@@ -20,11 +20,11 @@ class Capacity:
     """Static sizes of one compiled program: the largest body box and the contact buffers.
 
     Contact keeps the cell pairs in which a corner of one cell lies in the other's box
-    (`physics.reach`), then runs in up to two tiers per substep: every env with buffers of `pairs`
-    directed cell pairs and `contacts` corner hits; then, only when some env of the batch overflowed
-    them, those envs again with buffers that hold every candidate (all those cell pairs, both
+    (`physics.reach`), then runs in up to three tiers per substep, each only when some env of the
+    batch needs it: buffers of `fast_pairs` directed cell pairs and `fast_contacts` corner hits; then
+    `pairs` and `contacts`; then buffers that hold every candidate (all those cell pairs, both
     directions, all four corners each) over a terrain window two voxels wider. No buffer can
-    overflow; the sizes only set the speed, never the results (the same bits in both tiers).
+    overflow; the sizes only set the speed, never the results (the same bits in every tier).
     `window` is the side, in voxels, of the terrain lookup window around each moving cell; the last
     tier's window holds any cell box spanning up to `window` voxels, that is an edge stretched to about
     four times its rest length after the clamps (never seen: benchmarks/contact_hunt.py records the
@@ -32,12 +32,14 @@ class Capacity:
 
     height: int = 5
     width: int = 5
-    pairs: int = 32
-    contacts: int = 16
+    pairs: int = 64
+    contacts: int = 64
     window: int = 4
+    fast_pairs: int = 32
+    fast_contacts: int = 16
 
     def __post_init__(self):
-        for f in ("height", "width", "pairs", "contacts", "window"):
+        for f in ("height", "width", "pairs", "contacts", "window", "fast_pairs", "fast_contacts"):
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or v <= 0:
                 raise ValueError(f"Capacity.{f} must be a positive integer, got {v!r}")
