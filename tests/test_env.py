@@ -62,18 +62,20 @@ def test_vmap_equals_one_at_a_time(env, bodies):
 
 
 def test_contact_buffer_tiers_change_speed_not_results(env, bodies):
-    """The envs of a batch that overflow the first tier's contact buffers run again in the last tier
-    (every candidate, a wider terrain window): buffers that nearly always overflow and the default give
-    the same bits, also under a nested vmap (the population x envs layout of PPO)."""
+    """The fast contact buffers fall back to full capacity for a whole batch when any env overflows
+    them, and full capacity to the last tier (every candidate, a wider terrain window): a fast tier and
+    full buffers that nearly always overflow (fast -> full -> last tier in nearly every substep) and the
+    default give the same bits, also under a nested vmap (the population x envs layout of PPO). Ten
+    steps: a pass of the last tier costs about 40x a substep of this batch."""
     params = env.make_batch_params(bodies[:8])
-    want = _rollout(env, params, 30, batched=True)
-    other = misco_jax.make(TASK, capacity=Capacity(pairs=4, contacts=1))
-    for got, ref in zip(_rollout(other, other.make_batch_params(bodies[:8]), 30, batched=True), want):
+    want = _rollout(env, params, 10, batched=True)
+    other = misco_jax.make(TASK, capacity=Capacity(fast_pairs=4, fast_contacts=1, pairs=8, contacts=2))
+    for got, ref in zip(_rollout(other, other.make_batch_params(bodies[:8]), 10, batched=True), want):
         np.testing.assert_array_equal(got, ref)
     axes = env.batch_axes()
     grouped = jax.tree.map(lambda ax, sub: sub if ax is None else jax.tree.map(
         lambda x: x.reshape((2, 4) + x.shape[1:]), sub), axes, params, is_leaf=lambda x: x is None)
-    nested = jax.jit(jax.vmap(jax.vmap(_rollout_fn(env, 30), in_axes=(axes,)), in_axes=(axes,)))
+    nested = jax.jit(jax.vmap(jax.vmap(_rollout_fn(env, 10), in_axes=(axes,)), in_axes=(axes,)))
     for got, ref in zip(nested(grouped), want):
         np.testing.assert_array_equal(np.asarray(got).reshape(ref.shape), ref)
 

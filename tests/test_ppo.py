@@ -11,7 +11,8 @@ import pytest
 import misco_jax
 from misco_jax.rl import networks as nets
 from misco_jax.rl.config import PPOConfig, PPOHyperparams
-from misco_jax.rl.controller import actor_action, export_controller, load_controller, save_controller
+from misco_jax.rl.controller import (actor_action, closed_loop_returns, export_controller, load_controller,
+                                     save_controller)
 from misco_jax.rl.normalize import init_rms, update_rms
 from misco_jax.rl.ppo import PopulationTrainer, _normalised_obs, prepare, train
 
@@ -184,21 +185,12 @@ def test_cli_writes_results_and_loadable_controllers(tmp_path, capsys):
     assert printed == on_disk and len(on_disk) == 4
     assert [(r["seed"], len(r["body"])) for r in on_disk] == [(0, 2), (5, 2), (0, 5), (5, 5)]
     env = misco_jax.make("Walker-v0")
-    entry = on_disk[0]
-    ctrl = load_controller(out / entry["controller"])
-    # Closed loop through the env on the host: the exported callable reproduces final_return.
-    params = env.make_params(entry["body"])
-    mask = np.asarray(env.obs_mask(params))
-    obs, state = env.reset(jax.random.PRNGKey(0), params)
-    step = jax.jit(env.step_no_reset)
-    total = 0.0
-    for _ in range(env.max_steps):
-        action = env.pad_action(ctrl(np.asarray(obs)[mask]), params)
-        obs, state, reward, terminated, _ = step(state, action, params)
-        total += float(reward)
-        if bool(terminated):
-            break
-    assert total == pytest.approx(entry["final_return"], abs=1e-3)
+    # Closed loop through the env on the host, every member: the callables loaded from the files
+    # reproduce final_return (Walker-v0's reset draws nothing, so any reset key will do)
+    loaded = [load_controller(out / entry["controller"]) for entry in on_disk]
+    params = env.make_batch_params([entry["body"] for entry in on_disk])
+    totals = closed_loop_returns(env, params, loaded, jax.random.split(jax.random.PRNGKey(0), len(on_disk)))
+    np.testing.assert_allclose(totals, [entry["final_return"] for entry in on_disk], rtol=0, atol=1e-3)
     with pytest.raises(SystemExit):
         main(["--task", "Walker-v9", "--bodies", bodies, "--out", str(out)])
     with pytest.raises(SystemExit):
