@@ -66,7 +66,7 @@ def test_contact_buffer_tiers_change_speed_not_results(env, bodies):
     them, and full capacity to the last tier (every candidate, a wider terrain window): a fast tier and
     full buffers that nearly always overflow (fast -> full -> last tier in nearly every substep) and the
     default give the same bits, also under a nested vmap (the population x envs layout of PPO). Ten
-    steps: a pass of the last tier costs about 40x a substep of this batch."""
+    steps: a pass of the last tier costs tens of substeps of this batch."""
     params = env.make_batch_params(bodies[:8])
     want = _rollout(env, params, 10, batched=True)
     other = misco_jax.make(TASK, capacity=Capacity(fast_pairs=4, fast_contacts=1, pairs=8, contacts=2))

@@ -114,7 +114,10 @@ def test_rigid_clamp_waves_equal_the_sequential_loop():
 
 def test_compact_returns_the_first_true_indices_in_order():
     rng = np.random.default_rng(3)
-    cases = [(700, 96, 0.12), (700, 96, 0.5), (768, 48, 0.03), (37, 64, 0.6), (64, 10, 0.0), (33, 40, 1.0)]
+    # the last three use the binary search for words (size x words >= physics.SEARCH_FROM), as the last
+    # contact tier does (11,600 corner tests into as many slots for a 5x5 body)
+    cases = [(700, 96, 0.12), (700, 96, 0.5), (768, 48, 0.03), (37, 64, 0.6), (64, 10, 0.0), (33, 40, 1.0),
+             (2900, 1450, 0.1), (11600, 11600, 0.02), (4100, 4100, 1.0)]
     for n, size, p in cases:
         masks = rng.random((6, n)) < p
         idx, count = jax.jit(jax.vmap(lambda m: physics.compact(m, size)))(jnp.asarray(masks))

@@ -89,13 +89,20 @@ def _pick(values: jnp.ndarray, index: jnp.ndarray) -> jnp.ndarray:
     return out
 
 
+SEARCH_FROM = 4096  # slots x words from which `compact` finds words by binary search (measured crossover)
+
+
 def compact(mask: jnp.ndarray, size: int):
     """Indices of the first `size` True entries of a 1-D mask (padded with 0) and the True count.
 
     The mask is packed into 32-bit words; slot k finds its word from the words' running popcounts and
     then the bit by a 5-step binary search on popcounts. Every step is elementwise over the slots, so
     it vectorises; a prefix scan with a scatter (the obvious way) costs ~2.7x more on XLA-CPU, where its
-    ~10 levels are each a kernel of their own and the scatter is a scalar loop."""
+    ~10 levels are each a kernel of their own and the scatter is a scalar loop. Finding each slot's word
+    by comparing it with every word's running count costs slots x words: fine for the fast and full
+    tiers' buffers, but the last tier compacts ~11,600 corner tests into as many slots (~4 M
+    comparisons per env), so from SEARCH_FROM comparisons on the word is found by a binary search
+    (`searchsorted`): the same indices, 30x faster there (105 -> 3.5 ms for 8 envs)."""
     n = mask.shape[0]
     n_words = -(-n // 32)
     bits = jnp.pad(mask, (0, n_words * 32 - n)).reshape(n_words, 32).astype(jnp.uint32)
@@ -104,7 +111,11 @@ def compact(mask: jnp.ndarray, size: int):
     through = jnp.cumsum(counts)  # True entries up to and including each word
     total = through[-1]
     slot = jnp.arange(size, dtype=jnp.int32)
-    word = jnp.minimum(jnp.sum((through[None, :] <= slot[:, None]).astype(jnp.int32), axis=1), n_words - 1)
+    if size * n_words < SEARCH_FROM:
+        word = jnp.sum((through[None, :] <= slot[:, None]).astype(jnp.int32), axis=1)
+    else:  # the number of words whose running count is <= slot, as above
+        word = jnp.searchsorted(through, slot, side="right", method="scan_unrolled").astype(jnp.int32)
+    word = jnp.minimum(word, n_words - 1)
     rank = slot - (through[word] - counts[word])  # the wanted True's rank inside its word
     w = words[word]
     bit = jnp.zeros(size, jnp.int32)
