@@ -19,7 +19,7 @@ import misco_jax
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.misco import ALGOS as MISCO_ALGOS
 from misco_jax.algorithms.eda import GROUPS
-from misco_jax.envs.tasks import TASKS
+from misco_jax.envs.tasks import ALIASES, TASKS
 from misco_jax.io import atomic_write_bytes, atomic_write_json
 from misco_jax.rl.config import PPOConfig
 from misco_jax.rl.controller import LoadedController, actor_action, load_controller, save_controller
@@ -79,7 +79,7 @@ def method_label(algo: str, config: dict) -> str:
 def parse_tasks(text: str) -> tuple[str, ...]:
     if text in GROUPS:
         return GROUPS[text]
-    tasks = tuple(t.strip() for t in text.split(",") if t.strip())
+    tasks = tuple(ALIASES.get(t.strip(), t.strip()) for t in text.split(",") if t.strip())
     bad = [t for t in tasks if t not in TASKS]
     if bad or not tasks:
         raise ValueError(f"unknown task(s) {bad or text!r}; use a group ({', '.join(GROUPS)}) or tasks from: "

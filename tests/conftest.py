@@ -13,6 +13,9 @@ _CACHE = os.environ.get("MISCO_JAX_TEST_CACHE", os.path.join(os.path.dirname(os.
 misco_jax.configure(compilation_cache=_CACHE, min_compile_secs=0.5, x64=True)
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
+# the tasks recorded in tests/data/parity (EvoGym's first nine); the others are in tests/data/parity_suite
+FIRST_NINE = ("Walker-v0", "Climber-v0", "DownStepper-v0", "Carrier-v0", "Pusher-v0", "Catcher-v0",
+              "PlatformJumper-v0", "Flipper-v0", "Jumper-v0")
 
 
 @pytest.fixture(autouse=True)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import misco_jax
-from conftest import DATA
+from conftest import DATA, FIRST_NINE
 
 CASES = sorted(glob.glob(os.path.join(DATA, "parity", "*.npz")))
 # parity.py's --check targets, applied to this subset
@@ -44,7 +44,7 @@ def results():
 
 def test_subset_covers_all_tasks_and_a_drop():
     tasks = {str(np.load(p)["task"]) for p in CASES}
-    assert tasks == set(misco_jax.TASKS)
+    assert tasks == set(FIRST_NINE)
     assert any("drop" in os.path.basename(p) for p in CASES)
     assert sum(os.path.getsize(p) for p in CASES) < 2 * 1024 * 1024
 

@@ -30,9 +30,10 @@ from misco_jax.models import mecvae, umda
 GROUPS = {
     "g1": ("Walker-v0", "Climber-v0", "DownStepper-v0"),
     "g2": ("Carrier-v0", "Pusher-v0", "Catcher-v0"),
-    # A deliberate deviation: the authors grouped Flipper and Jumper with Balancer-v0 and PlatformJumper
-    # with two traversal tasks that misco-jax does not implement.
-    "g3": ("Flipper-v0", "Jumper-v0", "PlatformJumper-v0"),
+    "g3": ("Flipper-v0", "Jumper-v0", "Balancer-v0"),
+    # the substitute g3 of earlier versions, kept so their runs can be repeated; the authors' G4
+    # (PlatformJumper-v0, GapJumper-v0, Traverser-v0) waits for Traverser-v0's many rigid blocks
+    "g3-platform": ("Flipper-v0", "Jumper-v0", "PlatformJumper-v0"),
 }
 
 

@@ -156,8 +156,14 @@ class Env:
                 pkg_ort = ob.orientation(ppos, ref, pmask)
         if task.floor_reach:
             floor = ob.floor_sensor(robot_com_vox, params.terrain.points[layout], task.floor_reach)
+        ceiling = area = extents = None
+        if task.ceiling_reach:
+            ceiling = ob.ceiling_sensor(robot_com_vox, params.terrain.points[layout], task.ceiling_reach)
+        if task.shape_metrics:
+            seen = ob.readback(rpos)
+            area, extents = ob.hull_area(seen, mask), ob.extents(seen, mask)
         return Snapshot(robot_com, ob.com(rvel, mask), robot_ort, pkg_com, pkg_vcom, pkg_ort, floor,
-                        robot_com_vox)
+                        robot_com_vox, ceiling, area, extents)
 
     def _observe(self, snap: Snapshot, sim: SimState, params: EnvParams) -> jnp.ndarray:
         pr = self.robot_points

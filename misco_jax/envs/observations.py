@@ -1,6 +1,7 @@
 """EvoGym's observation helpers (model §6) on padded point arrays with masks, in sim units."""
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -85,22 +86,96 @@ def orientation(points, ref_points, mask) -> jnp.ndarray:
     return jnp.where(chi > 0, 2 * TRUNC_PI - angle, angle)
 
 
+def _column_sensor(center_voxels, points, reach: int, span: float, below: bool) -> jnp.ndarray:
+    """Distances (sim units, 0..span / 10) from the COM to the nearest points below (the floor sensor,
+    model §6.4) or above it (the ceiling sensor, evogym-tasks-suite.md §2.2) in 2*reach+1 columns,
+    k = -reach..reach. Computed in voxel units, with EvoGym's strict window tests c + (k -+ 0.5), so
+    points exactly on a column edge count in neither column, as in EvoGym."""
+    c = center_voxels
+    t = exact_div(points, 0.1)
+    tx, ty = t[:, 0], t[:, 1]
+    side = (ty < c[1]) if below else (ty > c[1])
+    near = (tx > c[0] - (reach + 0.5)) & (tx < c[0] + (reach + 0.5)) & side
+    ks = jnp.arange(-reach, reach + 1, dtype=c.dtype)
+    lo, hi = c[0] + (ks - 0.5), c[0] + (ks + 0.5)
+    in_col = near[None, :] & (tx[None, :] > lo[:, None]) & (tx[None, :] < hi[:, None])
+    found = jnp.any(in_col, axis=1)
+    if below:  # the highest point below the COM, c_y - span where there is none
+        top = jnp.max(jnp.where(in_col, ty[None, :], -jnp.inf), axis=1)
+        gap = c[1] - jnp.where(found, top, -span + c[1])
+    else:  # the lowest point above it, c_y + span where there is none
+        bottom = jnp.min(jnp.where(in_col, ty[None, :], jnp.inf), axis=1)
+        gap = jnp.where(found, bottom, c[1] + span) - c[1]
+    return mul(jnp.clip(gap, 0.0, span), 0.1)
+
+
 def floor_sensor(center_voxels, terrain_points, reach: int, span: float = 5.0) -> jnp.ndarray:
     """Heights (sim units, 0..0.5) of the terrain below the body at 2*reach+1 columns (model §6.4).
 
     `center_voxels` is the body's COM in voxel units; window edges use EvoGym's c + (k - 0.5)."""
-    c = center_voxels
-    t = exact_div(terrain_points, 0.1)
-    tx, ty = t[:, 0], t[:, 1]
-    near = (tx > c[0] - (reach + 0.5)) & (tx < c[0] + (reach + 0.5)) & (ty < c[1])
-    ks = jnp.arange(-reach, reach + 1, dtype=c.dtype)
-    lo, hi = c[0] + (ks - 0.5), c[0] + (ks + 0.5)
-    in_col = near[None, :] & (tx[None, :] > lo[:, None]) & (tx[None, :] < hi[:, None])
-    top = jnp.max(jnp.where(in_col, ty[None, :], -jnp.inf), axis=1)
-    top = jnp.where(jnp.any(in_col, axis=1), top, -span + c[1])
-    return mul(jnp.clip(c[1] - top, 0.0, span), 0.1)
+    return _column_sensor(center_voxels, terrain_points, reach, span, below=True)
 
 
-def upright_violation(ort):
-    """DownStepper/PlatformJumper's 'flipped over' test: pi/2 < ort < 3pi/2 with Python's pi."""
-    return (ort > np.pi / 2) & (ort < 3 * np.pi / 2)
+def ceiling_sensor(center_voxels, terrain_points, reach: int, span: float = 5.0) -> jnp.ndarray:
+    """Clearances (sim units, 0..0.5) to the terrain above the body at 2*reach+1 columns
+    (evogym-tasks-suite.md §2.2, CaveCrawler-v0 and Climber-v2): side walls count, as in EvoGym."""
+    return _column_sensor(center_voxels, terrain_points, reach, span, below=False)
+
+
+def readback(points: jnp.ndarray) -> jnp.ndarray:
+    """Positions as EvoGym's `object_pos_at_time` returns them to the task code: divided by the voxel
+    size and multiplied by it again (evogym-tasks-suite.md §2.1)."""
+    return mul(exact_div(points, 0.1), 0.1)
+
+
+def hull_area(points: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """Area of the convex hull of the masked points (evogym-tasks-suite.md §2.4), counter-clockwise.
+
+    EvoGym marches around the hull by gift wrapping; any exact hull gives the same area to rounding
+    (the spec measured <= 3e-16), so this is Andrew's monotone chain: points sorted by (x, y), then a
+    lower and an upper chain, each a stack popped while the last turn is not counter-clockwise. Each
+    keep-or-pop decision is one sign test, so nearly collinear points cannot make the chains disagree
+    (an all-pairs edge test can count an edge twice). The shoelace sum runs over both chains."""
+    cap = points.shape[0]
+    big = jnp.asarray(jnp.inf, points.dtype)
+    order = jnp.lexsort((points[:, 1], jnp.where(mask, points[:, 0], big)))
+    pts = points[order]
+    n = mask.sum()
+
+    def turn(o, a, b):
+        return cross(a - o, b - o)
+
+    def chain(indices):
+        def push(i, carry):
+            stack, size = carry
+            k = indices[i]
+            p = pts[k]
+            live = k < n  # padding slots (sorted last) neither pop nor push
+
+            def bad(c):
+                st, sz = c
+                return live & (sz >= 2) & (turn(st[jnp.maximum(sz - 2, 0)], st[jnp.maximum(sz - 1, 0)], p) <= 0)
+
+            stack, size = jax.lax.while_loop(bad, lambda c: (c[0], c[1] - 1), (stack, size))
+            stack = jnp.where(live, stack.at[size].set(p), stack)
+            return stack, jnp.where(live, size + 1, size)
+
+        return jax.lax.fori_loop(0, cap, push, (jnp.zeros((cap + 1, 2), points.dtype), jnp.int32(0)))
+
+    ks = jnp.arange(cap)
+    lower, n_lower = chain(ks)
+    upper, n_upper = chain(jnp.where(ks < n, n - 1 - ks, ks))  # the real points right to left
+
+    def edges(stack, size):
+        j = jnp.arange(cap)
+        terms = cross(stack[:-1], stack[1:])
+        return jnp.sum(jnp.where(j < size - 1, terms, 0.0))
+
+    return (edges(lower, n_lower) + edges(upper, n_upper)) * 0.5
+
+
+def extents(points: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
+    """(width, height) of the masked points' bounding box (WingspanMazimizer-v0, HeightMaximizer-v0)."""
+    hi = jnp.max(jnp.where(mask[:, None], points, -jnp.inf), axis=0)
+    lo = jnp.min(jnp.where(mask[:, None], points, jnp.inf), axis=0)
+    return hi - lo

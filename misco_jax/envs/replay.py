@@ -7,6 +7,7 @@ import numpy as np
 
 from misco_jax.envs.env import Env, layout_for_offset
 from misco_jax.sim.numerics import with_x64
+from misco_jax.sim.body import compile_object
 from misco_jax.sim.scene import Capacity
 
 CHUNK = 50  # env steps per compiled call; episodes of any length reuse the one program
@@ -30,15 +31,19 @@ def _chunk_runner(env: Env):
 
 
 @with_x64
-def replay(task, body, actions, *, start=None, package_offset=None, precision="float64",
+def replay(task, body, actions, *, start=None, package_offset=None, goals=None, precision="float64",
            capacity: Capacity | None = None) -> dict:
     """Run `actions` (T, n_act) open loop in `task` from reset and return what EvoGym would report.
 
     Returns unpadded numpy arrays in EvoGym's point order and sim units: robot_pos and robot_vel
-    (T'+1, 2, n), obs (T'+1, d), reward (T',), terminated (T',) and, for tasks with a box,
-    package_pos (T'+1, 2, 12); T' <= T stops at the first terminated step, as EvoGym's episode does.
+    (T'+1, 2, n), obs (T'+1, d), reward (T',), terminated (T',) and, for tasks with movable objects,
+    objects {name: (T'+1, 2, m)} (each in its own EvoGym point order) and package_pos (T'+1, 2, m), all
+    of them together; T' <= T stops at the first terminated step, as EvoGym's episode does. `goals` is
+    for tasks that draw goals at reset; no shipped task does yet, so it must be None.
     It runs with JAX's 64-bit types on (`with_x64`), so it works whether or not the caller enabled x64."""
     env = Env(task, capacity or Capacity(), precision)
+    if goals is not None:
+        raise ValueError(f"{task} draws no goals at reset, so replay takes no goals=")
     params = env.make_params(body, start=start)
     acts = np.asarray(actions, dtype=np.float64)
     n_act = int(params.body.n_actuators)
@@ -79,7 +84,13 @@ def replay(task, body, actions, *, start=None, package_offset=None, precision="f
         "terminated": series("terminated", None) if outs else np.zeros(0, bool),
     }
     if env.task.has_package:
-        result["package_pos"] = np.transpose(pos[:, env.robot_points:], (0, 2, 1))
+        moving = np.transpose(pos[:, env.robot_points:], (0, 2, 1))
+        result["package_pos"] = moving
+        result["objects"], p0 = {}, 0
+        for obj in env.world.dynamic_objects:  # EvoGym's global order, each object's own point order
+            m = compile_object(obj.grid, obj.connections).n_points
+            result["objects"][obj.name] = moving[:, :, p0:p0 + m]
+            p0 += m
     if outs and series("overflow", None).any():
         raise RuntimeError("a cell box spanned more voxels than the contact window holds (a cell stretched "
                            "to about four times its size); results would not be exact. Replay again with "

@@ -1,4 +1,5 @@
-"""The nine EvoGym tasks: worlds, observation layouts, rewards and terminations (model §7)."""
+"""EvoGym's tasks: worlds, observation layouts, rewards and terminations (model §7 for the first nine,
+evogym-tasks-suite.md §4 for the further ones)."""
 from __future__ import annotations
 
 import dataclasses
@@ -29,6 +30,9 @@ class Snapshot:
     pkg_ort: jnp.ndarray | None
     floor: jnp.ndarray | None
     robot_com_voxels: jnp.ndarray
+    ceiling: jnp.ndarray | None = None
+    hull_area: jnp.ndarray | None = None  # convex-hull area of the robot's points (shape tasks)
+    extents: jnp.ndarray | None = None  # (width, height) of the robot's points (shape tasks)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +48,8 @@ class TaskSpec:
     robot_orientation: bool = False
     package_orientation: bool = False
     floor_reach: int = 0
+    ceiling_reach: int = 0
+    shape_metrics: bool = False
 
     @property
     def has_package(self) -> bool:
@@ -103,14 +109,6 @@ def _climber(pre, post, flips):
     return r + jnp.where(done, 1.0, 0.0), done, flips
 
 
-def _downstepper(pre, post, flips):
-    r = _dx(pre, post)
-    goal = post.robot_com[0] > 74 * 0.1
-    flipped = ob.upright_violation(post.robot_ort)
-    r = r + jnp.where(goal, 2.0, 0.0) + jnp.where(flipped, -3.0, 0.0)
-    return r, goal | flipped, flips
-
-
 def _carrier(pre, post, flips):
     r = 0.5 * (post.pkg_com[0] - pre.pkg_com[0]) + 0.5 * _dx(pre, post)
     r = r + jnp.where(post.pkg_com[1] < 3.0 * 0.1, mul(10.0, post.pkg_com[1] - pre.pkg_com[1]), 0.0)
@@ -133,14 +131,6 @@ def _catcher(pre, post, flips):
     return r, jnp.array(False), flips
 
 
-def _platformjumper(pre, post, flips):
-    r = _dx(pre, post)
-    fell = post.robot_com[1] < 4 * 0.1
-    flipped = ob.upright_violation(post.robot_ort)
-    r = r + jnp.where(fell, -3.0, 0.0) + jnp.where(flipped, -3.0, 0.0)
-    return r, fell | flipped, flips
-
-
 def _flipper(pre, post, flips):
     o1, o2 = pre.robot_ort, post.robot_ort
     f1 = mul(2 * np.pi, flips.astype(o1.dtype)) + o1
@@ -155,6 +145,75 @@ def _jumper(pre, post, flips):
     return r, jnp.array(False), flips
 
 
+# ---------------------------------------------------------------------------------------------
+# rewards shared by several tasks, and those of the further tasks (evogym-tasks-suite.md §4);
+# thresholds are the float64 values EvoGym's expressions produce (§0), which matter only at exact ties
+
+
+def _goal_and_fall(goal_x=None, goal_bonus=2.0, band=None, fall_y=None):
+    """Δx of the robot, then a goal bonus past goal_x (terminated), then -3 and terminated when the
+    orientation is inside `band` (open interval) or the COM's y is below fall_y, in that order."""
+    def reward(pre, post, flips):
+        r = _dx(pre, post)
+        done = jnp.array(False)
+        if goal_x is not None:
+            goal = post.robot_com[0] > goal_x
+            r, done = r + jnp.where(goal, goal_bonus, 0.0), done | goal
+        if band is not None:
+            flipped = (post.robot_ort > band[0]) & (post.robot_ort < band[1])
+            r, done = r + jnp.where(flipped, -3.0, 0.0), done | flipped
+        if fall_y is not None:
+            fell = post.robot_com[1] < fall_y
+            r, done = r + jnp.where(fell, -3.0, 0.0), done | fell
+        return r, done, flips
+    return reward
+
+
+UPRIGHT = (np.pi / 2, 3 * np.pi / 2)  # "flipped over": pi/2 < ort < 3pi/2, with Python's pi
+
+
+def _toward(target):
+    """Balancer-v0/v1: progress towards the point `target` in x and in y, added."""
+    tx, ty = target
+
+    def reward(pre, post, flips):
+        rx = jnp.abs(tx - pre.robot_com[0]) - jnp.abs(tx - post.robot_com[0])
+        ry = jnp.abs(ty - pre.robot_com[1]) - jnp.abs(ty - post.robot_com[1])
+        return rx + ry, jnp.array(False), flips
+    return reward
+
+
+def _thrower(pre, post, flips):
+    m = mul(0.25, pre.robot_com[0] - post.robot_com[0])
+    m = jnp.where(post.robot_com[0] < 0, -m, m)
+    return (post.pkg_com[0] - pre.pkg_com[0]) + m, jnp.array(False), flips
+
+
+def _shape(metric):
+    def reward(pre, post, flips):
+        return metric(pre, post), jnp.array(False), flips
+    return reward
+
+
+def _climber_v2(pre, post, flips):
+    return _dx(pre, post, 1) + mul(0.2, _dx(pre, post)), jnp.array(False), flips
+
+
+def _vcom_ort(s):
+    return [s.robot_vcom, s.robot_ort[None]]
+
+
+def _traverse(name, start, max_steps, reward):
+    """UpStepper-v0, ObstacleTraverser-v0/v1, Hurdler-v0, GapJumper-v0: [vcom, ort, relpos, floor D5]."""
+    return TaskSpec(name, _file_world(name, start), max_steps, _vcom_ort, lambda s: [s.floor], 3, 11, reward,
+                    robot_orientation=True, floor_reach=5)
+
+
+def _shape_task(name, max_steps, metric):
+    return TaskSpec(name, _file_world("ShapeChange", (7, 1)), max_steps, lambda s: [], lambda s: [], 0, 0,
+                    _shape(metric), shape_metrics=True)
+
+
 TASKS: dict[str, TaskSpec] = {
     "Walker-v0": TaskSpec("Walker-v0", _file_world("Walker-v0", (1, 1)), 500,
                           lambda s: [s.robot_vcom], lambda s: [], 2, 0, _walker),
@@ -162,7 +221,7 @@ TASKS: dict[str, TaskSpec] = {
                            lambda s: [s.robot_vcom], lambda s: [], 2, 0, _climber),
     "DownStepper-v0": TaskSpec("DownStepper-v0", _file_world("DownStepper-v0", (1, 11)), 500,
                                lambda s: [s.robot_vcom, s.robot_ort[None]], lambda s: [s.floor], 3, 11,
-                               _downstepper, robot_orientation=True, floor_reach=5),
+                               _goal_and_fall(74 * 0.1, band=UPRIGHT), robot_orientation=True, floor_reach=5),
     "Carrier-v0": TaskSpec("Carrier-v0", _file_world("Carrier-v0", (1, 1)), 500,
                            lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom], lambda s: [], 6, 0,
                            _carrier),
@@ -174,15 +233,40 @@ TASKS: dict[str, TaskSpec] = {
                            lambda s: [], 7, 0, _catcher, package_orientation=True),
     "PlatformJumper-v0": TaskSpec("PlatformJumper-v0", _file_world("PlatformJumper-v0", (1, 6)), 1000,
                                   lambda s: [s.robot_vcom, s.robot_ort[None]], lambda s: [s.floor], 3, 11,
-                                  _platformjumper, robot_orientation=True, floor_reach=5),
+                                  _goal_and_fall(band=UPRIGHT, fall_y=4 * 0.1), robot_orientation=True, floor_reach=5),
     "Flipper-v0": TaskSpec("Flipper-v0", _file_world("Flipper-v0", (60, 1)), 600,
                            lambda s: [s.robot_ort[None]], lambda s: [], 1, 0, _flipper, robot_orientation=True),
     "Jumper-v0": TaskSpec("Jumper-v0", _file_world("Jumper-v0", (32, 1)), 500,
                           lambda s: [s.robot_vcom], lambda s: [s.floor], 2, 5, _jumper, floor_reach=2),
+    # the further tasks whose physics the first nine already need (evogym-tasks-suite.md §6)
+    "Balancer-v0": TaskSpec("Balancer-v0", _file_world("Balancer-v0", (15, 3)), 600,
+                            lambda s: [s.robot_ort[None]], lambda s: [], 1, 0, _toward((1.7000000000000002, 0.5)),
+                            robot_orientation=True),
+    "Balancer-v1": TaskSpec("Balancer-v1", _file_world("Balancer-v1", (10, 1)), 600,
+                            lambda s: [s.robot_ort[None]], lambda s: [], 1, 0, _toward((1.75, 0.6000000000000001)),
+                            robot_orientation=True),
+    "UpStepper-v0": _traverse("UpStepper-v0", (1, 1), 600,
+                              _goal_and_fall(6.9, band=(1.3089969389957472, 4.974188368183839))),
+    "ObstacleTraverser-v0": _traverse("ObstacleTraverser-v0", (2, 1), 1000, _goal_and_fall(7.9, band=UPRIGHT)),
+    "ObstacleTraverser-v1": _traverse("ObstacleTraverser-v1", (2, 4), 1000, _goal_and_fall(5.9)),
+    "Hurdler-v0": _traverse("Hurdler-v0", (2, 4), 1000, _goal_and_fall(band=UPRIGHT)),
+    "GapJumper-v0": _traverse("GapJumper-v0", (1, 6), 1000, _goal_and_fall(fall_y=0.4)),
+    "Thrower-v0": TaskSpec("Thrower-v0", _file_world("Thrower-v0", (1, 1)), 300,
+                           lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom], lambda s: [], 6, 0,
+                           _thrower),
+    "AreaMaximizer-v0": _shape_task("AreaMaximizer-v0", 600, lambda a, b: mul(10.0, b.hull_area - a.hull_area)),
+    "AreaMinimizer-v0": _shape_task("AreaMinimizer-v0", 600, lambda a, b: mul(10.0, a.hull_area - b.hull_area)),
+    "WingspanMazimizer-v0": _shape_task("WingspanMazimizer-v0", 600, lambda a, b: b.extents[0] - a.extents[0]),
+    "HeightMaximizer-v0": _shape_task("HeightMaximizer-v0", 500, lambda a, b: b.extents[1] - a.extents[1]),
+    "Climber-v2": TaskSpec("Climber-v2", _file_world("Climber-v2", (1, 1)), 1000, _vcom_ort,
+                           lambda s: [s.ceiling], 3, 7, _climber_v2, robot_orientation=True, ceiling_reach=3),
 }
+
+ALIASES = {"WingspanMaximizer-v0": "WingspanMazimizer-v0"}  # EvoGym registers the misspelling
 
 
 def get_task(name: str) -> TaskSpec:
+    name = ALIASES.get(name, name)
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
     return TASKS[name]

@@ -11,7 +11,11 @@ import numpy as np
 from misco_jax.bodies import EMPTY, FIXED, has_actuator
 
 WORLD_FILES = ("Walker-v0", "Climber-v0", "DownStepper-v0", "Carrier-v0", "Pusher-v0", "PlatformJumper-v0",
-               "Flipper-v0", "Jumper-v0", "package", "peg")
+               "Flipper-v0", "Jumper-v0", "Balancer-v0", "Balancer-v1", "UpStepper-v0", "ObstacleTraverser-v0",
+               "ObstacleTraverser-v1", "Hurdler-v0", "GapJumper-v0", "Thrower-v0", "ShapeChange", "Climber-v2",
+               "BidirectionalWalker-v0", "BridgeWalker-v0", "CaveCrawler-v0", "Traverser-v0", "Lifter-v0",
+               "Carrier-v1", "Pusher-v1", "BeamToppler-v0", "BeamSlider-v0", "Climber-v1", "package", "peg",
+               "rigid_1x1", "rigid_2x2", "rigid_3x3")
 
 
 @dataclasses.dataclass(frozen=True)

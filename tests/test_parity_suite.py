@@ -1,0 +1,116 @@
+"""Parity of the further EvoGym tasks (evogym-tasks-suite.md) with EvoGym 2.0.0: one recorded case per
+task, trimmed to 100 steps (tests/data/parity_suite, made by tests/data/make_parity_subset.py).
+
+The full replay of every recorded case (`-m parity_full`, not run by CI) reads the reference folder
+named by MISCO_PARITY_DIR (default ../shared/reference) and skips where it is missing."""
+import glob
+import os
+
+import numpy as np
+import pytest
+
+import misco_jax
+from conftest import DATA, FIRST_NINE
+from misco_jax.envs import observations as ob
+
+CASES = sorted(glob.glob(os.path.join(DATA, "parity_suite", "*.npz")))
+
+
+def _replay(ref):
+    kw = {k: tuple(int(x) for x in ref[k]) for k in ("start", "package_offset", "goals") if k in ref.files}
+    return misco_jax.replay(str(ref["task"]), ref["body"], ref["actions"], **kw)
+
+
+def _errors(ref, got):
+    """The short-horizon drifts of parity.py (first 50 steps) and the reward over the whole case."""
+    r = {"pos_short": np.abs(got["robot_pos"][:51] - ref["robot_pos"][:51]).max(),
+         "vel_short": np.abs(got["robot_vel"][:51] - ref["robot_vel"][:51]).max(),
+         "obs_reset": np.abs(got["obs"][0] - ref["obs"][0]).max(),
+         "obs_short": np.abs(got["obs"][1:51] - ref["obs"][1:51]).max(),
+         "reward": abs(got["reward"].sum() - ref["reward"].sum()),
+         "length_match": len(got["reward"]) == len(ref["reward"])}
+    names = [str(n) for n in ref["object_names"]] if "object_names" in ref.files else []
+    if names:
+        r["obj_short"] = max(np.abs(got["objects"][n][:51] - ref[f"object_pos__{n}"][:51]).max() for n in names)
+    return r
+
+
+@pytest.fixture(scope="module")
+def results():
+    return {os.path.basename(p): _errors(np.load(p), _replay(np.load(p))) for p in CASES}
+
+
+def test_subset_has_one_case_per_further_task():
+    tasks = [str(np.load(p)["task"]) for p in CASES]
+    assert len(tasks) == len(set(tasks))
+    assert set(tasks) == set(misco_jax.TASKS) - set(FIRST_NINE)
+    assert sum(os.path.getsize(p) for p in CASES) < 2 * 1024 * 1024
+
+
+def test_further_tasks_track_evogym_to_storage_precision(results):
+    # the references are float32 (~3e-8 at these magnitudes); the bounds leave room above that
+    for case, r in results.items():
+        assert r["length_match"], (case, r)
+        assert r["pos_short"] < 1e-6, (case, r)
+        assert r["vel_short"] < 1e-5, (case, r)
+        assert r["obs_reset"] < 1e-6, (case, r)  # the t = 0 orientation artefact included
+        assert r["obs_short"] < 1e-5, (case, r)
+        assert r["reward"] < 1e-6, (case, r)
+        assert r.get("obj_short", 0.0) < 1e-6, (case, r)
+
+
+def test_moving_objects_are_returned_in_their_own_point_order():
+    ref = np.load(os.path.join(DATA, "parity_suite", "Thrower-v0__s0__sine.npz"))
+    got = _replay(ref)
+    assert set(got["objects"]) == {"package"}
+    assert got["objects"]["package"].shape == ref["object_pos__package"].shape
+    np.testing.assert_array_equal(got["objects"]["package"], got["package_pos"])
+
+
+def test_wingspan_alias_and_goals_argument():
+    assert misco_jax.make("WingspanMaximizer-v0").task.name == "WingspanMazimizer-v0"
+    ref = np.load(CASES[0])
+    with pytest.raises(ValueError, match="goals"):
+        misco_jax.replay(str(ref["task"]), ref["body"], ref["actions"][:2], goals=(30, 40))
+
+
+def _gift_wrap_area(p):
+    """EvoGym's own hull (evogym-tasks-suite.md §2.4): gift wrapping from the lowest-index leftmost point,
+    then the shoelace formula."""
+    start = int(np.flatnonzero(p[:, 0] == p[:, 0].min())[0])
+    hull, cur = [start], start
+    for _ in range(len(p)):
+        cand = 0
+        for k in range(1, len(p)):
+            u, v = p[cand] - p[cur], p[k] - p[cur]
+            side = u[0] * v[1] - u[1] * v[0]
+            if cand == cur or np.all(p[cand] == p[cur]) or side < 0:
+                cand = k
+        if cand == start:
+            break
+        hull.append(cand)
+        cur = cand
+    else:
+        raise AssertionError("gift wrapping did not close")
+    v = p[hull]
+    return 0.5 * np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1])
+
+
+def test_hull_area_matches_gift_wrapping_with_padding_and_collinear_points():
+    import jax
+
+    area = jax.jit(ob.hull_area)
+    rng = np.random.default_rng(0)
+    cap = 40
+    for trial in range(30):
+        k = int(rng.integers(4, cap))
+        if trial % 2:  # lattice points: many collinear ones, as an undeformed body has
+            p = rng.integers(0, 6, (k, 2)).astype(np.float64) * 0.1
+            p[:4] = [[0, 0], [0.5, 0], [0.5, 0.5], [0, 0.5]]
+            p = p[np.sort(np.unique(p, axis=0, return_index=True)[1])]  # distinct, as a body's points are
+            k = len(p)
+        else:
+            p = rng.normal(size=(k, 2))
+        padded = np.concatenate([p, np.repeat(p[:1] * 0 + 9.0, cap - k, axis=0)])  # padding far outside
+        got = float(area(padded, np.arange(cap) < k))
+        assert abs(got - _gift_wrap_area(p)) < 1e-12, (trial, got)
