@@ -32,7 +32,7 @@ class EnvState:
     sim: SimState
     step: jnp.ndarray  # () int32 env steps taken in this episode
     layout: jnp.ndarray  # () int32 world layout (Catcher's random offsets)
-    flips: jnp.ndarray  # () int32 Flipper's flip counter
+    memo: object  # the task's own state: Flipper's flip counter, BidirectionalWalker's goals, else () int32
     overflow: jnp.ndarray  # () bool, sticky: a contact buffer overflowed this episode
 
 
@@ -172,13 +172,14 @@ class Env:
         parts = self.task.head(snap) + [rx, ry] + self.task.tail(snap)
         return jnp.concatenate([jnp.atleast_1d(p) for p in parts]).astype(self.dtype)
 
-    def _initial_state(self, layout, params: EnvParams) -> EnvState:
+    def _initial_state(self, layout, params: EnvParams, key=None, goals=None) -> EnvState:
         init = params.body.robot_init
         dyn = params.terrain.dynamic_init[layout].astype(init.dtype)
         pos = jnp.concatenate([init, dyn])
         zeros = jnp.zeros_like(pos)
+        memo = self.task.init_memo(jax.random.PRNGKey(0) if key is None else key, goals)
         return EnvState(sim=SimState(pos, zeros, zeros), step=jnp.int32(0), layout=jnp.int32(layout),
-                        flips=jnp.int32(0), overflow=jnp.array(False))
+                        memo=memo, overflow=jnp.array(False))
 
     @with_x64
     def draw_layout(self, key) -> jnp.ndarray:
@@ -193,15 +194,18 @@ class Env:
         return (ox + 6) * 6 + oy
 
     @with_x64
-    def reset_to_layout(self, layout, params: EnvParams):
-        state = self._initial_state(layout, params)
-        obs = self._observe(self._snapshot(state.sim, params, layout), state.sim, params)
-        return obs, state
+    def reset_to_layout(self, layout, params: EnvParams, key=None, goals=None):
+        """(obs, state) at the start of an episode in a given layout. BidirectionalWalker-v0 draws its
+        goals from `key` (a fixed key where None), unless `goals` lists them (voxel x positions)."""
+        state = self._initial_state(layout, params, key, goals)
+        snap = dataclasses.replace(self._snapshot(state.sim, params, layout), memo=state.memo)
+        return self._observe(snap, state.sim, params), state
 
     @with_x64
     def reset(self, key, params: EnvParams):
-        """(obs, state) at the start of an episode. Catcher's layout is drawn from `key`."""
-        return self.reset_to_layout(self.draw_layout(key), params)
+        """(obs, state) at the start of an episode. Catcher's layout and BidirectionalWalker's goals are
+        drawn from `key`."""
+        return self.reset_to_layout(self.draw_layout(key), params, jax.random.fold_in(key, 1))
 
     @with_x64
     def step_no_reset(self, state: EnvState, action, params: EnvParams):
@@ -215,12 +219,12 @@ class Env:
         pre = self._snapshot(state.sim, params, state.layout)
         sim, aborted, overflow = env_substeps(state.sim, action, params.body, params.terrain, state.layout,
                                               self.capacity)
-        post = self._snapshot(sim, params, state.layout)
-        reward, terminated, flips = self.task.reward(pre, post, state.flips)
+        post = dataclasses.replace(self._snapshot(sim, params, state.layout), memo=state.memo)
+        reward, terminated, memo = self.task.reward(pre, post, state.memo)
         reward = reward + jnp.where(aborted, INSTABILITY_PENALTY, 0.0)
         terminated = terminated | aborted
         obs = self._observe(post, sim, params)
-        new_state = EnvState(sim=sim, step=state.step + 1, layout=state.layout, flips=flips,
+        new_state = EnvState(sim=sim, step=state.step + 1, layout=state.layout, memo=memo,
                              overflow=state.overflow | overflow)
         info = {"unstable": aborted, "contact_overflow": new_state.overflow, "nonfinite_action": nonfinite}
         return obs, new_state, reward.astype(self.dtype), terminated, info

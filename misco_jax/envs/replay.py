@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from misco_jax.envs.env import Env, layout_for_offset
+from misco_jax.envs.tasks import draw_goals
 from misco_jax.sim.numerics import with_x64
 from misco_jax.sim.body import compile_object
 from misco_jax.sim.scene import Capacity
@@ -38,11 +39,12 @@ def replay(task, body, actions, *, start=None, package_offset=None, goals=None, 
     Returns unpadded numpy arrays in EvoGym's point order and sim units: robot_pos and robot_vel
     (T'+1, 2, n), obs (T'+1, d), reward (T',), terminated (T',) and, for tasks with movable objects,
     objects {name: (T'+1, 2, m)} (each in its own EvoGym point order) and package_pos (T'+1, 2, m), all
-    of them together; T' <= T stops at the first terminated step, as EvoGym's episode does. `goals` is
-    for tasks that draw goals at reset; no shipped task does yet, so it must be None.
+    of them together; T' <= T stops at the first terminated step, as EvoGym's episode does. `goals`
+    fixes BidirectionalWalker-v0's goal list (voxel x positions, as a recorded case stores them); other
+    tasks take none.
     It runs with JAX's 64-bit types on (`with_x64`), so it works whether or not the caller enabled x64."""
     env = Env(task, capacity or Capacity(), precision)
-    if goals is not None:
+    if goals is not None and env.task.init_memo is not draw_goals:
         raise ValueError(f"{task} draws no goals at reset, so replay takes no goals=")
     params = env.make_params(body, start=start)
     acts = np.asarray(actions, dtype=np.float64)
@@ -54,7 +56,7 @@ def replay(task, body, actions, *, start=None, package_offset=None, goals=None, 
         layout = layout_for_offset(env, package_offset)
     else:
         layout = int(env.draw_layout(jax.random.PRNGKey(0)))
-    obs0, state = env.reset_to_layout(layout, params)
+    obs0, state = env.reset_to_layout(layout, params, goals=goals)
     init_pos = np.asarray(state.sim.pos)
     T = acts.shape[0]
     padded = np.ones((T + (-T) % CHUNK, env.action_size))

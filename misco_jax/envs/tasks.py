@@ -7,8 +7,10 @@ import functools
 import itertools
 from typing import Callable
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from misco_jax.envs import observations as ob
 from misco_jax.sim.numerics import mul
@@ -33,6 +35,7 @@ class Snapshot:
     ceiling: jnp.ndarray | None = None
     hull_area: jnp.ndarray | None = None  # convex-hull area of the robot's points (shape tasks)
     extents: jnp.ndarray | None = None  # (width, height) of the robot's points (shape tasks)
+    memo: object = None  # the task's own state as the observation shows it (before this step's update)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +53,8 @@ class TaskSpec:
     floor_reach: int = 0
     ceiling_reach: int = 0
     shape_metrics: bool = False
+    # the task's own state (EnvState.memo): Flipper's flip counter by default, BidirectionalWalker's goals
+    init_memo: Callable = lambda key, goals=None: jnp.int32(0)
 
     @property
     def has_package(self) -> bool:
@@ -89,13 +94,17 @@ def catcher_layout(offset) -> int:
     return CATCHER_X.index(ox) * len(CATCHER_Y) + CATCHER_Y.index(oy)
 
 
+def _catcher_obs(s):  # Catcher-v0's head; BeamToppler-v0 and BeamSlider-v0 with the beam for the package
+    return [s.pkg_com - s.robot_com, s.robot_vcom, s.pkg_vcom, s.pkg_ort[None]]
+
+
 def _dx(pre: Snapshot, post: Snapshot, i: int = 0):
     return post.robot_com[i] - pre.robot_com[i]
 
 
-def _finish_line(reward, post, flips):
+def _finish_line(reward, post, flips, line=99 * 0.1):
     """Walker, Carrier and Pusher: +1 and terminated once the robot's COM passes x = 99 voxels."""
-    done = post.robot_com[0] > 99 * 0.1
+    done = post.robot_com[0] > line
     return reward + jnp.where(done, 1.0, 0.0), done, flips
 
 
@@ -115,12 +124,15 @@ def _carrier(pre, post, flips):
     return _finish_line(r, post, flips)
 
 
-def _pusher(pre, post, flips):
+def _push_terms(pre, post):
     gap_pre = jnp.abs(pre.robot_com[0] - pre.pkg_com[0])
     gap_post = jnp.abs(post.robot_com[0] - post.pkg_com[0])
     r = mul(0.75, post.pkg_com[0] - pre.pkg_com[0]) + 0.5 * _dx(pre, post) + (gap_pre - gap_post)
-    r = r + jnp.where(post.pkg_com[1] < 0.0, mul(10.0, post.pkg_com[1] - pre.pkg_com[1]), 0.0)
-    return _finish_line(r, post, flips)
+    return r + jnp.where(post.pkg_com[1] < 0.0, mul(10.0, post.pkg_com[1] - pre.pkg_com[1]), 0.0)
+
+
+def _pusher(pre, post, flips):
+    return _finish_line(_push_terms(pre, post), post, flips)
 
 
 def _catcher(pre, post, flips):
@@ -189,6 +201,139 @@ def _thrower(pre, post, flips):
     return (post.pkg_com[0] - pre.pkg_com[0]) + m, jnp.array(False), flips
 
 
+def _lifter(pre, post, flips):
+    r = mul(10.0, post.pkg_com[1] - pre.pkg_com[1])
+    r = r + mul(10.0, jnp.abs(0.55 - pre.pkg_com[0]) - jnp.abs(0.55 - post.pkg_com[0]))
+    r = r + jnp.where(post.robot_com[1] < 0.30000000000000004, mul(20.0, _dx(pre, post, 1)), 0.0)
+    return r, jnp.array(False), flips
+
+
+def _carrier_v1(pre, post, flips):
+    # EvoGym first computes a package-to-table term and then overwrites it (suite §8 item 2): no effect
+    r = jnp.abs(4.0 - pre.robot_com[0]) - jnp.abs(4.0 - post.robot_com[0])
+    h = jnp.where(post.pkg_com[0] > 2.0, 0.4, 0.6000000000000001)
+    r = r + jnp.where(post.pkg_com[1] < h, mul(10.0, post.pkg_com[1] - pre.pkg_com[1]), 0.0)
+    return r, jnp.array(False), flips
+
+
+def _pusher_v1(pre, post, flips):  # Pusher-v0's terms with the finish line at 6.9
+    return _finish_line(_push_terms(pre, post), post, flips, line=6.9)
+
+
+def _beam_gap(pre, post):
+    return jnp.abs(pre.pkg_com[0] - pre.robot_com[0]) - jnp.abs(post.pkg_com[0] - post.robot_com[0])
+
+
+def _beam_finish(r, post, flips):
+    done = post.pkg_com[0] < 0.2
+    return r + jnp.where(done, 1.0, 0.0), done, flips
+
+
+def _beam_toppler(pre, post, flips):
+    r = _beam_gap(pre, post) + jnp.abs(post.pkg_com[0] - pre.pkg_com[0])
+    r = r + mul(3.0, jnp.abs(post.pkg_com[1] - pre.pkg_com[1])) + mul(10.0, pre.pkg_com[1] - post.pkg_com[1])
+    return _beam_finish(r, post, flips)
+
+
+def _beam_slider(pre, post, flips):
+    return _beam_finish(_beam_gap(pre, post) + (post.pkg_com[0] - pre.pkg_com[0]), post, flips)
+
+
+# ---------------------------------------------------------------------------------------------
+# BidirectionalWalker-v0's goals (suite §4.23, §5)
+
+GOAL_BUFFER = 32  # goals held at once; a list that runs past it is continued from the goal key
+
+
+@struct.dataclass
+class GoalState:
+    """A goal list of any length: `buffer` holds goals base .. base + GOAL_BUFFER - 1 of it. When the
+    list has not ended by the buffer's last goal (`closed` False: its walked distance is still below
+    100), the next GOAL_BUFFER goals are drawn from `key` once the walker reaches it, so no episode can
+    run past the buffer. A list given whole (replay's goals=) is closed from the start."""
+
+    buffer: jnp.ndarray  # (GOAL_BUFFER,) int32 goal x positions, voxels
+    base: jnp.ndarray  # () int32 list index of buffer[0]
+    k: jnp.ndarray  # () int32 index of the current goal
+    closed: jnp.ndarray  # () bool the list's end is known
+    length: jnp.ndarray  # () int32 the list's length, where closed
+    cur: jnp.ndarray  # () int32 the last drawn goal and the distance walked through it (the generator)
+    dist: jnp.ndarray
+    key: jnp.ndarray  # the generator's key for further goals
+
+
+def _draw_goal_block(key, cur, dist, base):
+    """GOAL_BUFFER more goals of EvoGym's generator (randrange(20, 50) until the walked distance
+    reaches 100), from (cur, dist): the block, the new generator state and where the list ends."""
+    key, sub = jax.random.split(key)
+    g = jax.random.randint(sub, (GOAL_BUFFER,), 20, 50, jnp.int32)
+    walked = dist + jnp.cumsum(jnp.abs(g - jnp.concatenate([cur[None], g[:-1]])))
+    ends = walked >= 100
+    length = base + jnp.argmax(ends).astype(jnp.int32) + 1
+    return g, jnp.any(ends), length, g[-1], walked[-1], key
+
+
+def draw_goals(key, goals=None) -> GoalState:
+    """The goal list of one episode: drawn from `key` (EvoGym draws it from Python's `random`), or the
+    given list of voxel x positions (replaying a recorded episode)."""
+    zero = jnp.int32(0)
+    if goals is not None:
+        g = np.asarray(goals, dtype=np.int64).reshape(-1)
+        if not 1 <= len(g) <= GOAL_BUFFER:
+            raise ValueError(f"goals must list 1..{GOAL_BUFFER} goal x positions, got {len(g)}")
+        buf = np.zeros(GOAL_BUFFER, np.int32)
+        buf[: len(g)] = g
+        return GoalState(jnp.asarray(buf), zero, zero, jnp.array(True), jnp.int32(len(g)), jnp.int32(g[-1]),
+                         jnp.int32(100), jax.random.PRNGKey(0))
+    buf, closed, length, cur, dist, key = _draw_goal_block(key, jnp.int32(35), zero, zero)
+    return GoalState(buf, zero, zero, closed, length, cur, dist, key)
+
+
+def _current_goal(gs: GoalState) -> jnp.ndarray:
+    return gs.buffer[jnp.clip(gs.k - gs.base, 0, GOAL_BUFFER - 1)]
+
+
+def _advance(gs: GoalState) -> GoalState:
+    """The next goal; past the buffer's last one, the next block of the list."""
+    gs = gs.replace(k=gs.k + 1)
+
+    def refill(gs):
+        base = gs.base + GOAL_BUFFER
+        buf, closed, length, cur, dist, key = _draw_goal_block(gs.key, gs.cur, gs.dist, base)
+        return gs.replace(buffer=buf, base=base, closed=closed, length=length, cur=cur, dist=dist, key=key)
+
+    return jax.lax.cond((gs.k - gs.base >= GOAL_BUFFER) & ~gs.closed, refill, lambda g: g, gs)
+
+
+def _goal_x(gs: GoalState, like) -> jnp.ndarray:
+    return mul(_current_goal(gs).astype(like.dtype), 0.1)  # g * 0.1 in float64, as EvoGym
+
+
+def _goal_obs(s: Snapshot) -> list:
+    """[k, 0.1 g_k, 0.1 g_k - c_x] with the goal current at the start of the step."""
+    gx = _goal_x(s.memo, s.robot_com)
+    return [s.memo.k.astype(s.robot_com.dtype)[None], gx[None], (gx - s.robot_com[0])[None]]
+
+
+def _biwalk(pre, post, gs: GoalState):
+    """Reward for the last goal evaluated: a reached goal's progress gives way to the next goal's, and
+    several goals can be reached in one step; +1 and terminated when the list is done."""
+    def more(c):
+        _, hit, gs = c
+        return hit & ~(gs.closed & (gs.k >= gs.length))
+
+    def one(c):
+        _, _, gs = c
+        gx = _goal_x(gs, post.robot_com)
+        r = jnp.abs(gx - pre.robot_com[0]) - jnp.abs(gx - post.robot_com[0])
+        hit = jnp.abs(gx - post.robot_com[0]) < 0.2
+        return r, hit, jax.lax.cond(hit, _advance, lambda g: g, gs)
+
+    r, _, gs = jax.lax.while_loop(more, one, (jnp.zeros_like(post.robot_com[0]), jnp.array(True), gs))
+    done = gs.closed & (gs.k >= gs.length)
+    return r + jnp.where(done, 1.0, 0.0), done, gs
+
+
 def _shape(metric):
     def reward(pre, post, flips):
         return metric(pre, post), jnp.array(False), flips
@@ -228,9 +373,8 @@ TASKS: dict[str, TaskSpec] = {
     "Pusher-v0": TaskSpec("Pusher-v0", _file_world("Pusher-v0", (1, 1)), 500,
                           lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom], lambda s: [], 6, 0,
                           _pusher),
-    "Catcher-v0": TaskSpec("Catcher-v0", _catcher_world, 400,
-                           lambda s: [s.pkg_com - s.robot_com, s.robot_vcom, s.pkg_vcom, s.pkg_ort[None]],
-                           lambda s: [], 7, 0, _catcher, package_orientation=True),
+    "Catcher-v0": TaskSpec("Catcher-v0", _catcher_world, 400, _catcher_obs, lambda s: [], 7, 0, _catcher,
+                           package_orientation=True),
     "PlatformJumper-v0": TaskSpec("PlatformJumper-v0", _file_world("PlatformJumper-v0", (1, 6)), 1000,
                                   lambda s: [s.robot_vcom, s.robot_ort[None]], lambda s: [s.floor], 3, 11,
                                   _goal_and_fall(band=UPRIGHT, fall_y=4 * 0.1), robot_orientation=True, floor_reach=5),
@@ -258,6 +402,22 @@ TASKS: dict[str, TaskSpec] = {
     "AreaMinimizer-v0": _shape_task("AreaMinimizer-v0", 600, lambda a, b: mul(10.0, a.hull_area - b.hull_area)),
     "WingspanMazimizer-v0": _shape_task("WingspanMazimizer-v0", 600, lambda a, b: b.extents[0] - a.extents[0]),
     "HeightMaximizer-v0": _shape_task("HeightMaximizer-v0", 500, lambda a, b: b.extents[1] - a.extents[1]),
+    "Lifter-v0": TaskSpec("Lifter-v0", _file_world("Lifter-v0", (2, 3)), 300,
+                          lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom, s.pkg_ort[None]],
+                          lambda s: [], 7, 0, _lifter, package_orientation=True),
+    "Carrier-v1": TaskSpec("Carrier-v1", _file_world("Carrier-v1", (1, 4)), 1000,
+                           lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom], lambda s: [], 6, 0,
+                           _carrier_v1),
+    "Pusher-v1": TaskSpec("Pusher-v1", _file_world("Pusher-v1", (13, 1)), 600,
+                          lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom], lambda s: [], 6, 0,
+                          _pusher_v1),
+    "BeamToppler-v0": TaskSpec("BeamToppler-v0", _file_world("BeamToppler-v0", (1, 1)), 1000, _catcher_obs,
+                               lambda s: [], 7, 0, _beam_toppler, package_orientation=True),
+    "BeamSlider-v0": TaskSpec("BeamSlider-v0", _file_world("BeamSlider-v0", (1, 1)), 1000, _catcher_obs,
+                              lambda s: [], 7, 0, _beam_slider, package_orientation=True),
+    "BidirectionalWalker-v0": TaskSpec("BidirectionalWalker-v0", _file_world("BidirectionalWalker-v0", (33, 1)),
+                                       1000, lambda s: [s.robot_vcom], _goal_obs, 2, 3, _biwalk,
+                                       init_memo=draw_goals),
     "Climber-v2": TaskSpec("Climber-v2", _file_world("Climber-v2", (1, 1)), 1000, _vcom_ort,
                            lambda s: [s.ceiling], 3, 7, _climber_v2, robot_orientation=True, ceiling_reach=3),
 }

@@ -216,8 +216,10 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
     put(robot, 0, 0, 0)
     edge_act[: robot.n_edges] = robot.edge_actuators
     p0, e0, c0 = pr, er, cr
+    dyn_starts = []
     for t in dyn_topos:
         put(t, p0, e0, c0)
+        dyn_starts.append(p0)
         p0, e0, c0 = p0 + t.n_points, e0 + t.n_edges, c0 + t.n_cells
 
     point_edges = np.zeros((pm, POINT_DEGREE), dtype=np.int32)
@@ -230,13 +232,20 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
             point_sign[p, fill[p]] = sign
             fill[p] += 1
 
-    waves = rigid_waves(robot.rigid_items)
+    # the rigid clamp runs over every rigid cell of every object in global order (model §3.6): the
+    # robot's, then the movable objects' (rigid packages, beams, blocks); objects share no points, so
+    # their items fill the same waves
+    items = [robot.rigid_items] + [t.rigid_items + p0 for t, p0 in zip(dyn_topos, dyn_starts)]
+    items = np.concatenate(items).reshape(-1, 2)
+    waves = rigid_waves(items)
     n_waves = int(waves.max()) + 1 if len(waves) else 0
-    if n_waves > capacity.waves:  # a cell has at most 4 items, so this is a guard
-        raise ValueError(f"body needs {n_waves} rigid-clamp waves, over the capacity of {capacity.waves}")
-    wave_partner = np.tile(np.arange(pm, dtype=np.int32), (capacity.waves, 1))
-    wave_has = np.zeros((capacity.waves, pm), dtype=bool)
-    for (a, b), wv in zip(robot.rigid_items, waves):
+    # at most 4 items per cell, so an object has at most that many waves, and the objects run side by side
+    slots = max([capacity.waves] + [4 * t.n_cells for t in dyn_topos])
+    if n_waves > slots:  # a guard: cannot happen
+        raise ValueError(f"body needs {n_waves} rigid-clamp waves, over the capacity of {slots}")
+    wave_partner = np.tile(np.arange(pm, dtype=np.int32), (slots, 1))
+    wave_has = np.zeros((slots, pm), dtype=bool)
+    for (a, b), wv in zip(items, waves):
         wave_partner[wv, a], wave_partner[wv, b] = b, a
         wave_has[wv, a] = wave_has[wv, b] = True
 
