@@ -162,8 +162,8 @@ def test_reach_filter_drops_only_pairs_without_contacts():
             for dd in (c["dd_mask"], unfiltered):
                 cand = jnp.concatenate([dd, ds])
                 n = cand.shape[0]
-                out.append(physics._narrow_phase(cand, sid, c["cell_corners"], c["all_cells"], c["all_sides"], fd,
-                                                 n_dd=dd.shape[0], win=cap.window, cr=cap.cells, pairs=2 * n,
+                out.append(physics._narrow_phase(cand, sid, c["cell_corners"], c["all_cells"], c["all_sides"],
+                                                 c["all_objects"], fd, n_dd=dd.shape[0], win=cap.window, pairs=2 * n,
                                                  contacts=8 * n)[0])
             return out[0], out[1], jnp.sum(unfiltered) - jnp.sum(c["dd_mask"])
 

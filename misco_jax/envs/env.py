@@ -88,7 +88,7 @@ class Env:
 
     @functools.cached_property
     def terrain(self) -> Terrain:
-        return build_terrain(self.world)
+        return build_terrain(self.world, self.capacity)
 
     # ----------------------------------------------------------------- host-side construction
     def _cast(self, tree):
@@ -154,11 +154,17 @@ class Env:
             if task.package_orientation:
                 ref = params.terrain.dynamic_init[layout].astype(ppos.dtype)
                 pkg_ort = ob.orientation(ppos, ref, pmask)
-        if task.floor_reach:
-            floor = ob.floor_sensor(robot_com_vox, params.terrain.points[layout], task.floor_reach)
         ceiling = area = extents = None
-        if task.ceiling_reach:
-            ceiling = ob.ceiling_sensor(robot_com_vox, params.terrain.points[layout], task.ceiling_reach)
+        if task.floor_reach or task.ceiling_reach:
+            # every non-robot point where it is now: the static objects' from the terrain, the moving
+            # objects' (soft terrain, blocks) from the state (suite §6 F8)
+            terrain = params.terrain
+            still = jnp.where(terrain.static_points[:, None], terrain.points[layout].astype(rpos.dtype), jnp.nan)
+            seen = jnp.concatenate([still, sim.pos[pr:]])
+            if task.floor_reach:
+                floor = ob.floor_sensor(robot_com_vox, seen, task.floor_reach)
+            if task.ceiling_reach:
+                ceiling = ob.ceiling_sensor(robot_com_vox, seen, task.ceiling_reach)
         if task.shape_metrics:
             seen = ob.readback(rpos)
             area, extents = ob.hull_area(seen, mask), ob.extents(seen, mask)

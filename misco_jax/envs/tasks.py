@@ -86,6 +86,20 @@ def _catcher_world() -> WorldSpec:
     return WorldSpec(robot_start=(22, 1), layouts=tuple(layouts), layout_offsets=tuple(offsets))
 
 
+# Traverser-v0's movable rigid blocks (suite §4.10): (x, y, side) of block_0 .. block_26
+TRAVERSER_BLOCKS = ((20, 1, 3), (24, 1, 3), (27, 1, 2), (31, 1, 3), (34, 1, 3), (38, 1, 2), (41, 1, 3), (45, 1, 3),
+                    (21, 4, 3), (24, 4, 2), (26, 4, 1), (29, 4, 2), (31, 4, 3), (34, 4, 2), (36, 4, 2), (40, 4, 3),
+                    (43, 4, 2), (46, 4, 3), (20, 7, 2), (23, 7, 2), (26, 7, 2), (29, 7, 2), (32, 7, 2), (35, 7, 2),
+                    (38, 7, 2), (41, 7, 2), (44, 7, 2))
+
+
+@functools.cache
+def _traverser_world() -> WorldSpec:
+    _, ground = load_world("Traverser-v0")
+    blocks = [placed(load_object(f"rigid_{n}x{n}"), f"block_{i}", x, y) for i, (x, y, n) in enumerate(TRAVERSER_BLOCKS)]
+    return WorldSpec(robot_start=(1, 9), layouts=(tuple(sort_objects(list(ground) + blocks)),))
+
+
 def catcher_layout(offset) -> int:
     """Index of Catcher's layout for the voxel offset (dx, dy), dx in -6..4, dy in 0..5."""
     ox, oy = int(offset[0]), int(offset[1])
@@ -112,10 +126,13 @@ def _walker(pre, post, flips):
     return _finish_line(_dx(pre, post), post, flips)
 
 
-def _climber(pre, post, flips):
-    r = _dx(pre, post, 1)
-    done = post.robot_com[1] > 86 * 0.1
-    return r + jnp.where(done, 1.0, 0.0), done, flips
+def _climb(line):
+    """Climber-v0/v1: Δy of the robot; +1 and terminated once its COM's y passes `line`."""
+    def reward(pre, post, flips):
+        r = _dx(pre, post, 1)
+        done = post.robot_com[1] > line
+        return r + jnp.where(done, 1.0, 0.0), done, flips
+    return reward
 
 
 def _carrier(pre, post, flips):
@@ -363,7 +380,7 @@ TASKS: dict[str, TaskSpec] = {
     "Walker-v0": TaskSpec("Walker-v0", _file_world("Walker-v0", (1, 1)), 500,
                           lambda s: [s.robot_vcom], lambda s: [], 2, 0, _walker),
     "Climber-v0": TaskSpec("Climber-v0", _file_world("Climber-v0", (1, 1)), 400,
-                           lambda s: [s.robot_vcom], lambda s: [], 2, 0, _climber),
+                           lambda s: [s.robot_vcom], lambda s: [], 2, 0, _climb(86 * 0.1)),
     "DownStepper-v0": TaskSpec("DownStepper-v0", _file_world("DownStepper-v0", (1, 11)), 500,
                                lambda s: [s.robot_vcom, s.robot_ort[None]], lambda s: [s.floor], 3, 11,
                                _goal_and_fall(74 * 0.1, band=UPRIGHT), robot_orientation=True, floor_reach=5),
@@ -418,6 +435,16 @@ TASKS: dict[str, TaskSpec] = {
     "BidirectionalWalker-v0": TaskSpec("BidirectionalWalker-v0", _file_world("BidirectionalWalker-v0", (33, 1)),
                                        1000, lambda s: [s.robot_vcom], _goal_obs, 2, 3, _biwalk,
                                        init_memo=draw_goals),
+    "Traverser-v0": TaskSpec("Traverser-v0", _traverser_world, 600, _vcom_ort, lambda s: [s.floor], 3, 11,
+                             _goal_and_fall(5.9), robot_orientation=True, floor_reach=5),
+    # objects mixing fixed and soft cells (suite §6 F1): a sagging bridge, a soft cave, soft pipe walls
+    "BridgeWalker-v0": TaskSpec("BridgeWalker-v0", _file_world("BridgeWalker-v0", (2, 5)), 500, _vcom_ort,
+                                lambda s: [], 3, 0, _goal_and_fall(6.0, goal_bonus=1.0), robot_orientation=True),
+    "CaveCrawler-v0": TaskSpec("CaveCrawler-v0", _file_world("CaveCrawler-v0", (1, 2)), 1000,
+                               lambda s: [s.robot_vcom], lambda s: [s.floor, s.ceiling], 2, 22,
+                               _goal_and_fall(6.9, goal_bonus=1.0), floor_reach=5, ceiling_reach=5),
+    "Climber-v1": TaskSpec("Climber-v1", _file_world("Climber-v1", (1, 1)), 600, lambda s: [s.robot_vcom],
+                           lambda s: [], 2, 0, _climb(6.5)),
     "Climber-v2": TaskSpec("Climber-v2", _file_world("Climber-v2", (1, 1)), 1000, _vcom_ort,
                            lambda s: [s.ceiling], 3, 7, _climber_v2, robot_orientation=True, ceiling_reach=3),
 }

@@ -129,7 +129,7 @@ def compact(mask: jnp.ndarray, size: int):
     return jnp.where(slot < total, word * 32 + bit, 0), total
 
 
-def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, fd_vel, *, n_dd: int, win: int, cr: int,
+def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objects, fd_vel, *, n_dd: int, win: int,
                   pairs: int, contacts: int):
     """Forces from the first pairs / 2 unordered candidate pairs and their first `contacts` corner hits,
     and whether either buffer was too small (model §4; `contact_forces` builds the inputs). With
@@ -148,7 +148,7 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, fd_vel, *
     k_ds = jnp.clip(sel - n_dd, 0, n_ds - 1)
     first = jnp.where(is_dd, jnp.asarray(iu, dtype=jnp.int32)[k_dd], k_ds // (win * win))
     second = jnp.where(is_dd, jnp.asarray(ju, dtype=jnp.int32)[k_dd], sid.reshape(-1)[k_ds] + cd)
-    same_object = is_dd & ((first < cr) == (second < cr))
+    same_object = all_objects[first] == all_objects[second]  # self-contact counts twice (model §4.2)
     w_half = jnp.where(uvalid, jnp.where(same_object, 2.0, 1.0), 0.0).astype(dtype)
     m_cell = jnp.concatenate([first, second])
     r_cell = jnp.concatenate([second, first])
@@ -307,19 +307,23 @@ def exhaustive_window(capacity: Capacity) -> int:
 
 
 LAST_TIER_ENVS = 8  # envs per pass of the last contact tier (its buffers are ~5 MB per env)
+# unordered candidates per narrow phase of the last tier: a scene with more candidate slots (soft terrain,
+# Traverser's blocks) runs its true candidates in chunks of this many, so its memory stays bounded; the
+# nine first tasks' scenes have fewer (a 5x5 body with a package: 1,581), so they run in one chunk
+LAST_TIER_CHUNK = 2048
 
 
-_narrow_phase_jit = jax.jit(_narrow_phase, static_argnames=("n_dd", "win", "cr", "pairs", "contacts"))
+_narrow_phase_jit = jax.jit(_narrow_phase, static_argnames=("n_dd", "win", "pairs", "contacts"))
 
 
-def _batched_narrow_phase(candidates, ids, corners, cells, sides, vel, *, n_dd: int, win: int, cr: int, pairs: int,
+def _batched_narrow_phase(candidates, ids, corners, cells, sides, objects, vel, *, n_dd: int, win: int, pairs: int,
                           contacts: int):
     """`_narrow_phase` over a leading batch axis. The per-env function is jitted with its sizes static,
     so JAX traces it once per set of sizes, whatever the batch, and reuses that jaxpr at every other
     call site (each tier, each trace of the custom vmap rule, each program's steps): tracing the narrow
     phase was most of the time of tracing a step. XLA inlines the call: the same compiled program."""
-    kw = dict(n_dd=n_dd, win=win, cr=cr, pairs=pairs, contacts=contacts)
-    return jax.vmap(lambda *a: _narrow_phase_jit(*a, **kw)[:2])(candidates, ids, corners, cells, sides, vel)
+    kw = dict(n_dd=n_dd, win=win, pairs=pairs, contacts=contacts)
+    return jax.vmap(lambda *a: _narrow_phase_jit(*a, **kw)[:2])(candidates, ids, corners, cells, sides, objects, vel)
 
 
 def _tiered_narrow_phase(static: dict, fast: tuple, full: tuple, last_win: int):
@@ -338,13 +342,13 @@ def _tiered_narrow_phase(static: dict, fast: tuple, full: tuple, last_win: int):
 
     @custom_batching.custom_vmap
     def run(dd_mask, ds_mask, sid, window_spill, lo, hi, surf, occ, t_lo, t_hi, cell_corners, all_cells,
-            all_sides, fd_vel):
-        def narrow(candidates, ids, window, pairs, contacts, corners, cells, sides, vel):
-            return _batched_narrow_phase(candidates, ids, corners, cells, sides, vel, n_dd=static["n_dd"],
-                                         win=window, cr=static["cr"], pairs=pairs, contacts=contacts)
+            all_sides, all_objects, fd_vel):
+        def narrow(candidates, ids, window, pairs, contacts, corners, cells, sides, objects, vel):
+            return _batched_narrow_phase(candidates, ids, corners, cells, sides, objects, vel, n_dd=static["n_dd"],
+                                         win=window, pairs=pairs, contacts=contacts)
 
         candidates = jnp.concatenate([dd_mask, ds_mask], axis=1)
-        per_env = (cell_corners, all_cells, all_sides, fd_vel)
+        per_env = (cell_corners, all_cells, all_sides, all_objects, fd_vel)
 
         def last_tier(contact, spilled):
             b = contact.shape[0]
@@ -358,7 +362,21 @@ def _tiered_narrow_phase(static: dict, fast: tuple, full: tuple, last_win: int):
                 ds3, sid3, spill3 = jax.vmap(lambda *a: window_candidates(*a, last_win))(*sub[1:7])
                 every = jnp.concatenate([sub[0], ds3], axis=1)
                 n = every.shape[1]  # all unordered candidates, each used in both directions, 4 corners each
-                c3, _ = narrow(every, sid3, last_win, 2 * n, 8 * n, *sub[7:])
+                if n <= LAST_TIER_CHUNK:
+                    c3, _ = narrow(every, sid3, last_win, 2 * n, 8 * n, *sub[7:])
+                else:  # large scenes (soft terrain, many blocks): the candidates in chunks, forces summed
+                    rank = jnp.cumsum(every, axis=1, dtype=jnp.int32) - 1
+                    most = jnp.max(jnp.sum(every, axis=1, dtype=jnp.int32))
+                    q = LAST_TIER_CHUNK
+
+                    def chunk(c):
+                        acc, start = c
+                        part = every & (rank >= start) & (rank < start + q)
+                        f, _ = narrow(part, sid3, last_win, 2 * q, 8 * q, *sub[7:])
+                        return acc + f, start + q
+
+                    c3, _ = jax.lax.while_loop(lambda c: c[1] < most, chunk,
+                                               (jnp.zeros_like(contact[:slots]), jnp.int32(0)))
                 target = jnp.where(jnp.arange(slots) < count, idx, b)  # empty slots write nothing
                 return (contact.at[target].set(c3, mode="drop"), todo.at[target].set(False, mode="drop"),
                         spill.at[target].set(spill3, mode="drop"))
@@ -408,8 +426,9 @@ def _contact_inputs(pos: jnp.ndarray, body: SimBody, terrain: Terrain, layout) -
         dd_mask=touch.reshape(-1)[jnp.asarray(iu * cd + ju, dtype=jnp.int32)],  # unordered pairs i < j
         # every cell's corner positions, gathered once: pairs then copy a cell's 4 corners in one slice
         cell_corners=jnp.concatenate([corners, t_points[terrain.cell_points]]),
-        all_cells=jnp.concatenate([body.cell_points, terrain.cell_points + pm]),
+        all_cells=jnp.concatenate([body.cell_points, terrain.cell_ids]),  # one id space (Terrain.cell_ids)
         all_sides=jnp.concatenate([body.cell_side_surface, terrain.cell_side_surface]),
+        all_objects=jnp.concatenate([body.cell_object, terrain.cell_object]),
         occ=terrain.occupancy[layout], t_lo=terrain.cell_lo[layout].astype(dtype),
         t_hi=terrain.cell_hi[layout].astype(dtype))
 
@@ -422,11 +441,11 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     c = _contact_inputs(pos, body, terrain, layout)
     ds_mask, sid, window_spill = window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"],
                                                    capacity.window)
-    static = dict(n_dd=c["dd_mask"].shape[0], win=capacity.window, cr=capacity.cells)
+    static = dict(n_dd=c["dd_mask"].shape[0], win=capacity.window)
     full = (capacity.pairs, capacity.contacts)
     fast = (min(capacity.fast_pairs, capacity.pairs), min(capacity.fast_contacts, capacity.contacts))
     arrays = (c["dd_mask"], ds_mask, sid, window_spill, c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"],
-              c["t_hi"], c["cell_corners"], c["all_cells"], c["all_sides"], fd_vel)
+              c["t_hi"], c["cell_corners"], c["all_cells"], c["all_sides"], c["all_objects"], fd_vel)
     run = _tiered_narrow_phase(static, fast, full, exhaustive_window(capacity))
     contact, spilled = run(*[a[None] for a in arrays])
     return contact[0], c["overlap"], spilled[0]
@@ -443,8 +462,9 @@ def contact_demand(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     ds_mask, sid, _ = window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"], win)
     candidates = jnp.concatenate([c["dd_mask"], ds_mask])
     n = candidates.shape[0]
-    _, _, n_pairs, n_hits = _narrow_phase(candidates, sid, c["cell_corners"], c["all_cells"], c["all_sides"], fd_vel,
-                                          n_dd=c["dd_mask"].shape[0], win=win, cr=capacity.cells, pairs=2 * n,
+    _, _, n_pairs, n_hits = _narrow_phase(candidates, sid, c["cell_corners"], c["all_cells"], c["all_sides"],
+                                          c["all_objects"], fd_vel,
+                                          n_dd=c["dd_mask"].shape[0], win=win, pairs=2 * n,
                                           contacts=8 * n)
     lo, hi = c["lo"], c["hi"]
     span = jnp.floor(exact_div(hi, 0.1)).astype(jnp.int32) - jnp.floor(exact_div(lo, 0.1)).astype(jnp.int32)
@@ -479,6 +499,7 @@ def _spring_and_body_forces(x, w, rest, contact, body: SimBody):
 
 
 def _global_clamp(pos, body: SimBody):
+    """EvoGym's simultaneous +-25 % clamp (model §3.5); immobile points keep their positions."""
     a, b = body.edge_points[:, 0], body.edge_points[:, 1]
     d = pos[a] - pos[b]
     length = jnp.sqrt(dot2(d, d))
@@ -487,7 +508,7 @@ def _global_clamp(pos, body: SimBody):
     excess = jnp.where(strain > GLOBAL_MAX, length - mul(GLOBAL_MAX, body.edge_rest),
                        jnp.where(strain < GLOBAL_MIN, length - mul(GLOBAL_MIN, body.edge_rest), 0.0))
     corr = (d * jnp.where(body.edge_mask, excess / (safe * 2), 0.0)[:, None]) * GLOBAL_GAIN
-    return edge_accumulate(pos, corr, body)
+    return jnp.where(body.point_mobile[:, None], edge_accumulate(pos, corr, body), pos)
 
 
 def _rigid_clamp(pos, body: SimBody):
@@ -535,7 +556,9 @@ def substep(state: SimState, targets, body: SimBody, terrain: Terrain, layout, c
     k2x, k2v = mul(vel + k1v * 0.5, DT), mul(f(pos + k1x * 0.5, vel + k1v * 0.5), DT)
     k3x, k3v = mul(vel + k2v * 0.5, DT), mul(f(pos + k2x * 0.5, vel + k2v * 0.5), DT)
     k4x, k4v = mul(vel + k3v, DT), mul(f(pos + k3x, vel + k3v), DT)
-    live = body.point_mask[:, None]
+    # every point goes through the RK4 stages, immobile ones too (their stage drift reaches mobile
+    # neighbours through springs, suite §6 F1); only the final increment of an immobile point is dropped
+    live = body.point_mobile[:, None]
     new_pos = pos + jnp.where(live, exact_div(k1x + 2 * k2x + 2 * k3x + k4x, 6.0), 0.0)
     new_vel = vel + jnp.where(live, exact_div(k1v + 2 * k2v + 2 * k3v + k4v, 6.0), 0.0)
     new_pos = _rigid_clamp(_global_clamp(new_pos, body), body)

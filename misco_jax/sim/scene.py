@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from misco_jax.bodies import FIXED
 from misco_jax.sim.body import (ObjectTopology, as_body_grid, compile_object, max_edges, max_points,
                                 rigid_waves)
 from misco_jax.sim.world import PlacedObject
@@ -70,8 +71,13 @@ class Terrain:
 
     Leading axis L of the layout-dependent fields: Catcher-v0 has 66 layouts, other tasks one."""
 
-    points: jnp.ndarray  # (L, Pt, 2) terrain point positions
+    points: jnp.ndarray  # (L, Pt, 2) terrain point positions (static objects, then the mixed objects' start)
+    static_points: jnp.ndarray  # (Pt,) bool points of all-fixed objects (the mixed objects' move with the state)
     cell_points: jnp.ndarray  # (Ct, 4) terrain point ids TL, TR, BR, BL of each surface cell
+    cell_ids: jnp.ndarray  # (Ct, 4) the same corners in the contact's id space: a mixed object's points by
+    # their mobile index (< Pm), so corners it shares with its moving cells are recognised as shared;
+    # static objects' points as Pm + their terrain index
+    cell_object: jnp.ndarray  # (Ct,) int32 object of each cell (same-object contacts count twice)
     cell_side_surface: jnp.ndarray  # (Ct, 4) bool
     cell_lo: jnp.ndarray  # (L, Ct, 2) box of each terrain cell
     cell_hi: jnp.ndarray  # (L, Ct, 2)
@@ -94,7 +100,9 @@ class SimBody:
     edge_actuators: jnp.ndarray  # (Em, 2) int32 action ids, -1 for none
     point_edges: jnp.ndarray  # (Pm, 8) int32 incident edges
     point_edge_sign: jnp.ndarray  # (Pm, 8) -1 where the point is the edge's a, +1 for b, 0 padding
+    point_mobile: jnp.ndarray  # (Pm,) bool real points that move (a fixed cell's corners do not, §1.7)
     cell_points: jnp.ndarray  # (Cd, 4) int32 mobile point ids TL, TR, BR, BL
+    cell_object: jnp.ndarray  # (Cd,) int32 object of each cell: 0 the robot, then 1, 2, ... (padding -1)
     cell_side_surface: jnp.ndarray  # (Cd, 4) bool
     cell_surface: jnp.ndarray  # (Cd,) bool surface cells of real cells
     cell_shared: jnp.ndarray  # (Cd, 4, Cd) bool corner k of cell i is a point of cell j (host-built:
@@ -120,6 +128,8 @@ class WorldSpec:
 
     @property
     def dynamic_objects(self) -> tuple[PlacedObject, ...]:
+        """Every object with a point that can move: soft or rigid ones, and those mixing fixed cells with
+        soft ones (BridgeWalker's bridge): all their points are state, the fixed corners frozen."""
         return tuple(o for o in self.layouts[0] if not o.is_static)
 
     @property
@@ -128,7 +138,7 @@ class WorldSpec:
 
 
 def _terrain_surface_tables(objs: Sequence[PlacedObject], topos: Sequence[ObjectTopology]):
-    cell_points, side_surface, cell_xy = [], [], []
+    cell_points, side_surface, cell_xy = [np.zeros((0, 4), np.int64)], [np.zeros((0, 4), bool)], [np.zeros((0, 2))]
     base = 0
     for obj, topo in zip(objs, topos):
         h = obj.grid.shape[0]
@@ -142,15 +152,58 @@ def _terrain_surface_tables(objs: Sequence[PlacedObject], topos: Sequence[Object
             np.concatenate(cell_xy).astype(np.int64))
 
 
-def build_terrain(spec: WorldSpec) -> Terrain:
+def immobile_points(topo: ObjectTopology) -> np.ndarray:
+    """(n,) bool: corners of the object's fixed cells (model §1.7)."""
+    out = np.zeros(topo.n_points, dtype=bool)
+    out[topo.cell_points[topo.cell_material == FIXED].reshape(-1)] = True
+    return out
+
+
+def moving_cells(topo: ObjectTopology) -> np.ndarray:
+    """(C,) bool cells with a corner that moves: the moving objects' cells for contact. A mixed object's
+    all-fixed cells take part as terrain (the window lookup), exactly as EvoGym's pairs of two
+    all-immobile cells are skipped and forces on immobile points only feed their RK4 stages."""
+    return ~immobile_points(topo)[topo.cell_points].all(axis=1)
+
+
+def build_terrain(spec: WorldSpec, capacity: Capacity = Capacity()) -> Terrain:
+    """The terrain tables of a world: its all-fixed objects, then the all-fixed surface cells of the objects
+    that mix fixed and moving cells (whose points are part of the state, after the robot's)."""
     statics0 = spec.static_objects
+    dyn0 = spec.dynamic_objects
+    dyn_topos = [compile_object(o.grid, o.connections) for o in dyn0]
+    mixed = [(o, t) for o, t in zip(dyn0, dyn_topos) if immobile_points(t).any()]
     topos = [compile_object(o.grid, o.connections) for o in statics0]
     cell_points, side_surface, _ = _terrain_surface_tables(statics0, topos)
+    n_static = sum(t.n_points for t in topos)
+    pm = capacity.points + sum(t.n_points for t in dyn_topos)
+    cell_ids = cell_points.astype(np.int64) + pm
+    cell_object = np.concatenate([np.full(int(t.cell_surface.sum()), 1000 + i) for i, t in enumerate(topos)]
+                                 + [np.zeros(0, np.int64)])
+    # the mixed objects' fixed surface cells: positions from their start (frozen), ids their mobile ones
+    mobile0, base = {}, capacity.points
+    for o, t in zip(dyn0, dyn_topos):
+        mobile0[o.name] = base
+        base += t.n_points
+    extra_points, extra = [], n_static
+    for j, (o, t) in enumerate(mixed):
+        keep = t.cell_surface & ~moving_cells(t)
+        cell_points = np.concatenate([cell_points, (t.cell_points[keep] + extra).astype(np.int32)])
+        side_surface = np.concatenate([side_surface, t.cell_side_surface[keep]])
+        cell_ids = np.concatenate([cell_ids, t.cell_points[keep] + mobile0[o.name]])
+        cell_object = np.concatenate([cell_object, np.full(int(keep.sum()), 1 + dyn0.index(o))])
+        extra_points.append((o, t, keep))
+        extra += t.n_points
+    static_points = np.concatenate([np.ones(n_static, bool)] + [np.zeros(t.n_points, bool) for _, t, _ in extra_points])
     points, lo, hi, occ, dyn = [], [], [], [], []
     for layout in spec.layouts:
         statics = [o for o in layout if o.is_static]
-        pos = np.concatenate([t.positions(o.x, o.y) for o, t in zip(statics, topos)])
+        pos = np.concatenate([np.zeros((0, 2))] + [t.positions(o.x, o.y) for o, t in zip(statics, topos)]
+                             + [t.positions(o.x, o.y) for o, t, _ in extra_points])
         _, _, xy = _terrain_surface_tables(statics, topos)
+        for o, t, keep in extra_points:
+            rc = t.cell_rc[keep]
+            xy = np.concatenate([xy, np.stack([o.x + rc[:, 1], o.y + (o.grid.shape[0] - 1 - rc[:, 0])], axis=1)])
         corners = pos[cell_points]
         points.append(pos)
         lo.append(corners.min(axis=1))
@@ -168,7 +221,10 @@ def build_terrain(spec: WorldSpec) -> Terrain:
         grids[li, xy[:, 1], xy[:, 0]] = np.arange(len(xy), dtype=np.int32)
     return Terrain(
         points=jnp.asarray(np.stack(points)),
+        static_points=jnp.asarray(static_points),
         cell_points=jnp.asarray(cell_points),
+        cell_ids=jnp.asarray(cell_ids.astype(np.int32)),
+        cell_object=jnp.asarray(cell_object.astype(np.int32)),
         cell_side_surface=jnp.asarray(side_surface),
         cell_lo=jnp.asarray(np.stack(lo)),
         cell_hi=jnp.asarray(np.stack(hi)),
@@ -188,7 +244,8 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
         raise ValueError(f"body needs {robot.n_points} points / {robot.n_edges} edges, over the capacity")
     pd = sum(t.n_points for t in dyn_topos)
     ed = sum(t.n_edges for t in dyn_topos)
-    cd = sum(t.n_cells for t in dyn_topos)
+    dyn_cells = [moving_cells(t) for t in dyn_topos]  # a mixed object's all-fixed cells are terrain
+    cd = sum(int(m.sum()) for m in dyn_cells)
     pm, em, cm = pr + pd, er + ed, cr + cd
 
     edge_points = np.zeros((em, 2), dtype=np.int32)
@@ -200,27 +257,32 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
     cell_points = np.zeros((cm, 4), dtype=np.int32)
     cell_side_surface = np.zeros((cm, 4), dtype=bool)
     cell_surface = np.zeros(cm, dtype=bool)
+    cell_object = np.full(cm, -1, dtype=np.int32)
     point_mask = np.zeros(pm, dtype=bool)
+    point_mobile = np.zeros(pm, dtype=bool)
 
-    def put(topo: ObjectTopology, p0: int, e0: int, c0: int) -> None:
-        n, e, c = topo.n_points, topo.n_edges, topo.n_cells
+    def put(topo: ObjectTopology, p0: int, e0: int, c0: int, cells: np.ndarray, obj: int) -> int:
+        n, e, c = topo.n_points, topo.n_edges, int(cells.sum())
         point_mask[p0:p0 + n] = True
+        point_mobile[p0:p0 + n] = ~immobile_points(topo)
         edge_points[e0:e0 + e] = topo.edge_points + p0
         edge_rest[e0:e0 + e] = topo.edge_rest
         edge_k[e0:e0 + e] = topo.edge_stiffness
         edge_mask[e0:e0 + e] = True
-        cell_points[c0:c0 + c] = topo.cell_points + p0
-        cell_side_surface[c0:c0 + c] = topo.cell_side_surface
-        cell_surface[c0:c0 + c] = topo.cell_surface
+        cell_points[c0:c0 + c] = topo.cell_points[cells] + p0
+        cell_side_surface[c0:c0 + c] = topo.cell_side_surface[cells]
+        cell_surface[c0:c0 + c] = topo.cell_surface[cells]
+        cell_object[c0:c0 + c] = obj
+        return c
 
-    put(robot, 0, 0, 0)
+    put(robot, 0, 0, 0, np.ones(robot.n_cells, bool), 0)
     edge_act[: robot.n_edges] = robot.edge_actuators
     p0, e0, c0 = pr, er, cr
     dyn_starts = []
-    for t in dyn_topos:
-        put(t, p0, e0, c0)
+    for j, (t, cells) in enumerate(zip(dyn_topos, dyn_cells)):
+        c = put(t, p0, e0, c0, cells, j + 1)
         dyn_starts.append(p0)
-        p0, e0, c0 = p0 + t.n_points, e0 + t.n_edges, c0 + t.n_cells
+        p0, e0, c0 = p0 + t.n_points, e0 + t.n_edges, c0 + c
 
     point_edges = np.zeros((pm, POINT_DEGREE), dtype=np.int32)
     point_sign = np.zeros((pm, POINT_DEGREE))
@@ -268,7 +330,8 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
     padded_grid = np.zeros((capacity.height, capacity.width), dtype=np.int32)
     padded_grid[: grid.shape[0], : grid.shape[1]] = grid
     return dict(
-        robot_init=robot_init, point_mask=point_mask, n_robot_points=np.int32(robot.n_points),
+        robot_init=robot_init, point_mask=point_mask, point_mobile=point_mobile,
+        n_robot_points=np.int32(robot.n_points), cell_object=cell_object,
         edge_points=edge_points, edge_rest=edge_rest, edge_stiffness=edge_k, edge_mask=edge_mask,
         edge_actuators=edge_act, point_edges=point_edges, point_edge_sign=point_sign,
         cell_points=cell_points, cell_side_surface=cell_side_surface, cell_surface=cell_surface,
