@@ -31,8 +31,9 @@ GROUPS = {
     "g1": ("Walker-v0", "Climber-v0", "DownStepper-v0"),
     "g2": ("Carrier-v0", "Pusher-v0", "Catcher-v0"),
     "g3": ("Flipper-v0", "Jumper-v0", "Balancer-v0"),
-    # the substitute g3 of earlier versions, kept so their runs can be repeated; the authors' G4
-    # (PlatformJumper-v0, GapJumper-v0, Traverser-v0) waits for Traverser-v0's many rigid blocks
+    # the authors' code leaves G4 ambiguous (misco-reference.md §2.2); this is its most frequent list
+    "g4": ("PlatformJumper-v0", "GapJumper-v0", "Traverser-v0"),
+    # the substitute g3 of earlier versions (before Balancer-v0 existed), kept so their runs can be repeated
     "g3-platform": ("Flipper-v0", "Jumper-v0", "PlatformJumper-v0"),
 }
 

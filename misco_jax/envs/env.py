@@ -10,7 +10,7 @@ import numpy as np
 from flax import struct
 
 from misco_jax.envs import observations as ob
-from misco_jax.envs.tasks import INSTABILITY_PENALTY, Snapshot, TaskSpec, catcher_layout, get_task
+from misco_jax.envs.tasks import INSTABILITY_PENALTY, Snapshot, TaskSpec, catcher_layout, default_capacity, get_task
 from misco_jax.sim.numerics import mul, with_x64
 from misco_jax.sim.physics import SimState, env_substeps
 from misco_jax.sim.scene import Capacity, SimBody, Terrain, build_terrain, compile_body_arrays
@@ -253,8 +253,9 @@ class Env:
 
 
 def make(task: str, capacity: Capacity | None = None, precision: str = "float64") -> Env:
-    """An environment for an EvoGym task name (e.g. 'Walker-v0')."""
-    return Env(task, capacity or Capacity(), precision)
+    """An environment for an EvoGym task name (e.g. 'Walker-v0'); the capacity defaults to the task's
+    (`tasks.default_capacity`: a 5x5 body, larger contact buffers for soft terrain and many blocks)."""
+    return Env(task, capacity or default_capacity(task), precision)
 
 
 def layout_for_offset(env: Env, offset) -> int:

@@ -19,7 +19,9 @@ SUITE_CASES = ["Balancer-v0__mixed__sine", "Balancer-v1__s0__sine", "UpStepper-v
                "GapJumper-v0__mixed__sine", "Thrower-v0__s0__sine", "AreaMaximizer-v0__s1__sine",
                "AreaMinimizer-v0__walker__sine", "WingspanMazimizer-v0__s0__sine", "HeightMaximizer-v0__mixed__sine",
                "Climber-v2__s1__sine", "Lifter-v0__mixed__sine", "Carrier-v1__s0__sine", "Pusher-v1__walker__sine",
-               "BeamToppler-v0__mixed__sine", "BeamSlider-v0__s1__sine", "BidirectionalWalker-v0__s1__sine"]
+               "BeamToppler-v0__mixed__sine", "BeamSlider-v0__s1__sine", "BidirectionalWalker-v0__s1__sine",
+               "BridgeWalker-v0__s0__sine", "CaveCrawler-v0__walker__sine", "Climber-v1__mixed__sine",
+               "Traverser-v0__s1__sine"]
 
 
 def trim(src: str, name: str, out: str) -> None:
