@@ -22,14 +22,19 @@ def _replay(ref):
 
 
 def _errors(ref, got):
-    """The short-horizon drifts of parity.py (first 50 steps) and the reward over the whole case."""
+    """The drifts parity.py measures: over the first 50 steps, and the reward up to the last snapshot
+    before a point reaches the ill-conditioned y = 0 plane (its `regular_horizon`)."""
+    names = [str(n) for n in ref["object_names"]] if "object_names" in ref.files else []
+    moving = [f"object_pos__{n}" for n in names] + (["package_pos"] if "package_pos" in ref.files else [])
+    lows = [ref["robot_pos"][:, 1].min(axis=1)] + [ref[k][:, 1].min(axis=1) for k in moving]
+    below = np.flatnonzero(np.minimum.reduce(lows) < 0.0)
+    h = int(below[0]) if len(below) else len(ref["robot_pos"])
     r = {"pos_short": np.abs(got["robot_pos"][:51] - ref["robot_pos"][:51]).max(),
          "vel_short": np.abs(got["robot_vel"][:51] - ref["robot_vel"][:51]).max(),
          "obs_reset": np.abs(got["obs"][0] - ref["obs"][0]).max(),
          "obs_short": np.abs(got["obs"][1:51] - ref["obs"][1:51]).max(),
-         "reward": abs(got["reward"].sum() - ref["reward"].sum()),
+         "reward": abs(got["reward"][: h - 1].sum() - ref["reward"][: h - 1].sum()),
          "length_match": len(got["reward"]) == len(ref["reward"])}
-    names = [str(n) for n in ref["object_names"]] if "object_names" in ref.files else []
     for n in names:
         r[f"obj:{n}"] = np.abs(got["objects"][n][:51] - ref[f"object_pos__{n}"][:51]).max()
     if names:
@@ -145,3 +150,40 @@ def test_hull_area_matches_gift_wrapping_with_padding_and_collinear_points():
         padded = np.concatenate([p, np.repeat(p[:1] * 0 + 9.0, cap - k, axis=0)])  # padding far outside
         got = float(area(padded, np.arange(cap) < k))
         assert abs(got - _gift_wrap_area(p)) < 1e-12, (trial, got)
+
+
+# ------------------------------------------------------------------------------------------------
+# the full replay of every recorded case (`python -m pytest -m parity_full tests/test_parity_suite.py`;
+# not run by CI: about 18 minutes on 2 cores), held to parity.py --strict's per-task medians
+
+REFERENCE = os.environ.get("MISCO_PARITY_DIR", os.path.join(os.path.dirname(__file__), "..", "..", "shared",
+                                                            "reference"))
+FULL = sorted(glob.glob(os.path.join(REFERENCE, "evogym-trajectories*", "*.npz")))
+STRICT_MEDIANS = {"pos_short": 1e-6, "obs_short": 1e-5, "obj_short": 1e-5, "reward": 1e-4}
+# measured misses (README, "Parity"): long resting-contact episodes whose last-bit differences (EvoGym's
+# contact summation order) grow after hundreds of steps, and Traverser's bouncing block_5
+KNOWN = {("ObstacleTraverser-v1", "reward"), ("Carrier-v1", "reward"), ("Traverser-v0", "obj_short")}
+
+
+def _full_tasks():
+    return sorted({os.path.basename(p).split("__")[0] for p in FULL if not os.path.basename(p).startswith("drop")})
+
+
+@pytest.mark.parity_full
+@pytest.mark.parametrize("task", _full_tasks() or ["(no reference folder)"])
+def test_full_replay_meets_the_strict_medians(task):
+    if not FULL:
+        pytest.skip(f"no recorded cases under {REFERENCE} (set MISCO_PARITY_DIR)")
+    rows = [_errors(ref, _replay(ref)) for ref in (np.load(p) for p in FULL if os.path.basename(p).startswith(task + "__"))]
+    if str(task) == "Traverser-v0":  # the whole objects, not the test subset's split of block_5
+        for r in rows:
+            r["obj_short"] = max(v for k, v in r.items() if k.startswith("obj:"))
+    missed = []
+    for key, limit in STRICT_MEDIANS.items():
+        vals = [r[key] for r in rows if key in r]
+        if vals and np.median(vals) > limit:
+            missed.append((key, float(np.median(vals))))
+    known = [m for m in missed if (task, m[0]) in KNOWN]
+    assert [m for m in missed if (task, m[0]) not in KNOWN] == [], missed
+    if known:
+        pytest.xfail(f"measured miss: {known}")

@@ -10,6 +10,7 @@ import numpy as np
 from flax import struct
 
 from misco_jax.envs import observations as ob
+from misco_jax.envs.compat import box
 from misco_jax.envs.tasks import INSTABILITY_PENALTY, Snapshot, TaskSpec, catcher_layout, default_capacity, get_task
 from misco_jax.sim.numerics import mul, with_x64
 from misco_jax.sim.physics import SimState, env_substeps
@@ -122,6 +123,16 @@ class Env:
         head, tail = self.task.head_size, self.task.tail_size
         pts = jnp.arange(self.robot_points) < params.body.n_robot_points
         return jnp.concatenate([jnp.ones(head, bool), pts, pts, jnp.ones(tail, bool)])
+
+    def observation_space(self, params: EnvParams | None = None):
+        """gymnax `spaces.Box(-100, 100, (obs_size,))` of the padded observation (EvoGym's bounds; not
+        clipped, as in EvoGym); `obs_mask(params)` marks the real entries."""
+        return box(-100.0, 100.0, (self.obs_size,), self.dtype)
+
+    def action_space(self, params: EnvParams | None = None):
+        """gymnax `spaces.Box(0.6, 1.6, (action_size,))` of the padded action; `action_mask(params)`
+        marks the body's actuators (the other slots are ignored)."""
+        return box(ACTION_LOW, ACTION_HIGH, (self.action_size,), self.dtype)
 
     def action_mask(self, params: EnvParams) -> jnp.ndarray:
         return params.body.actuator_mask
@@ -241,14 +252,15 @@ class Env:
 
         `truncated` is the time limit (EvoGym's max_episode_steps), kept apart from `terminated`.
         When the episode ends, obs and state are those of a fresh episode (layout drawn from key);
-        the last observation of the finished episode is info['final_obs']."""
+        the last observation of the finished episode is info['final_observation'] (gymnax 1.0's name;
+        also info['final_obs'])."""
         obs, new_state, reward, terminated, info = self.step_no_reset(state, action, params)
         truncated = (new_state.step >= self.max_steps) & ~terminated
         done = terminated | truncated
         reset_obs, reset_state = self.reset(key, params)
         state_out = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, new_state)
         obs_out = jnp.where(done, reset_obs, obs)
-        info = dict(info, final_obs=obs)
+        info = dict(info, final_obs=obs, final_observation=obs)
         return obs_out, state_out, reward, terminated, truncated, info
 
 

@@ -368,8 +368,15 @@ def _vcom_ort(s):
     return [s.robot_vcom, s.robot_ort[None]]
 
 
+def _carry(name, start, max_steps, reward):
+    """Carrier-v0/v1, Pusher-v0/v1, Thrower-v0: [vcom(r), c_p - c_r, vcom(p), relpos]."""
+    return TaskSpec(name, _file_world(name, start), max_steps,
+                    lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom], lambda s: [], 6, 0, reward)
+
+
 def _traverse(name, start, max_steps, reward):
-    """UpStepper-v0, ObstacleTraverser-v0/v1, Hurdler-v0, GapJumper-v0: [vcom, ort, relpos, floor D5]."""
+    """DownStepper-v0, PlatformJumper-v0, UpStepper-v0, ObstacleTraverser-v0/v1, Hurdler-v0, GapJumper-v0:
+    [vcom, ort, relpos, floor D5]."""
     return TaskSpec(name, _file_world(name, start), max_steps, _vcom_ort, lambda s: [s.floor], 3, 11, reward,
                     robot_orientation=True, floor_reach=5)
 
@@ -389,20 +396,12 @@ TASKS: dict[str, TaskSpec] = {
                           lambda s: [s.robot_vcom], lambda s: [], 2, 0, _walker),
     "Climber-v0": TaskSpec("Climber-v0", _file_world("Climber-v0", (1, 1)), 400,
                            lambda s: [s.robot_vcom], lambda s: [], 2, 0, _climb(86 * 0.1)),
-    "DownStepper-v0": TaskSpec("DownStepper-v0", _file_world("DownStepper-v0", (1, 11)), 500,
-                               lambda s: [s.robot_vcom, s.robot_ort[None]], lambda s: [s.floor], 3, 11,
-                               _goal_and_fall(74 * 0.1, band=UPRIGHT), robot_orientation=True, floor_reach=5),
-    "Carrier-v0": TaskSpec("Carrier-v0", _file_world("Carrier-v0", (1, 1)), 500,
-                           lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom], lambda s: [], 6, 0,
-                           _carrier),
-    "Pusher-v0": TaskSpec("Pusher-v0", _file_world("Pusher-v0", (1, 1)), 500,
-                          lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom], lambda s: [], 6, 0,
-                          _pusher),
+    "DownStepper-v0": _traverse("DownStepper-v0", (1, 11), 500, _goal_and_fall(74 * 0.1, band=UPRIGHT)),
+    "Carrier-v0": _carry("Carrier-v0", (1, 1), 500, _carrier),
+    "Pusher-v0": _carry("Pusher-v0", (1, 1), 500, _pusher),
     "Catcher-v0": TaskSpec("Catcher-v0", _catcher_world, 400, _catcher_obs, lambda s: [], 7, 0, _catcher,
                            package_orientation=True),
-    "PlatformJumper-v0": TaskSpec("PlatformJumper-v0", _file_world("PlatformJumper-v0", (1, 6)), 1000,
-                                  lambda s: [s.robot_vcom, s.robot_ort[None]], lambda s: [s.floor], 3, 11,
-                                  _goal_and_fall(band=UPRIGHT, fall_y=4 * 0.1), robot_orientation=True, floor_reach=5),
+    "PlatformJumper-v0": _traverse("PlatformJumper-v0", (1, 6), 1000, _goal_and_fall(band=UPRIGHT, fall_y=4 * 0.1)),
     "Flipper-v0": TaskSpec("Flipper-v0", _file_world("Flipper-v0", (60, 1)), 600,
                            lambda s: [s.robot_ort[None]], lambda s: [], 1, 0, _flipper, robot_orientation=True),
     "Jumper-v0": TaskSpec("Jumper-v0", _file_world("Jumper-v0", (32, 1)), 500,
@@ -420,9 +419,7 @@ TASKS: dict[str, TaskSpec] = {
     "ObstacleTraverser-v1": _traverse("ObstacleTraverser-v1", (2, 4), 1000, _goal_and_fall(5.9)),
     "Hurdler-v0": _traverse("Hurdler-v0", (2, 4), 1000, _goal_and_fall(band=UPRIGHT)),
     "GapJumper-v0": _traverse("GapJumper-v0", (1, 6), 1000, _goal_and_fall(fall_y=0.4)),
-    "Thrower-v0": TaskSpec("Thrower-v0", _file_world("Thrower-v0", (1, 1)), 300,
-                           lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom], lambda s: [], 6, 0,
-                           _thrower),
+    "Thrower-v0": _carry("Thrower-v0", (1, 1), 300, _thrower),
     "AreaMaximizer-v0": _shape_task("AreaMaximizer-v0", 600, lambda a, b: mul(10.0, b.hull_area - a.hull_area)),
     "AreaMinimizer-v0": _shape_task("AreaMinimizer-v0", 600, lambda a, b: mul(10.0, a.hull_area - b.hull_area)),
     "WingspanMazimizer-v0": _shape_task("WingspanMazimizer-v0", 600, lambda a, b: b.extents[0] - a.extents[0]),
@@ -430,12 +427,8 @@ TASKS: dict[str, TaskSpec] = {
     "Lifter-v0": TaskSpec("Lifter-v0", _file_world("Lifter-v0", (2, 3)), 300,
                           lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom, s.pkg_ort[None]],
                           lambda s: [], 7, 0, _lifter, package_orientation=True),
-    "Carrier-v1": TaskSpec("Carrier-v1", _file_world("Carrier-v1", (1, 4)), 1000,
-                           lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom], lambda s: [], 6, 0,
-                           _carrier_v1),
-    "Pusher-v1": TaskSpec("Pusher-v1", _file_world("Pusher-v1", (13, 1)), 600,
-                          lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom], lambda s: [], 6, 0,
-                          _pusher_v1),
+    "Carrier-v1": _carry("Carrier-v1", (1, 4), 1000, _carrier_v1),
+    "Pusher-v1": _carry("Pusher-v1", (13, 1), 600, _pusher_v1),
     "BeamToppler-v0": TaskSpec("BeamToppler-v0", _file_world("BeamToppler-v0", (1, 1)), 1000, _catcher_obs,
                                lambda s: [], 7, 0, _beam_toppler, package_orientation=True),
     "BeamSlider-v0": TaskSpec("BeamSlider-v0", _file_world("BeamSlider-v0", (1, 1)), 1000, _catcher_obs,

@@ -30,6 +30,7 @@ import optax
 from flax import struct
 
 from misco_jax import tracing
+from misco_jax.envs.compat import unwrap
 from misco_jax.envs.env import ACTION_HIGH, ACTION_LOW, Env, EnvParams, EnvState
 from misco_jax.rl import networks as nets
 from misco_jax.rl.config import PPOConfig, PPOHyperparams, lr_at
@@ -376,6 +377,7 @@ def make_train(env: Env, config: PPOConfig, *, progress=None, mesh=None):
     same for every member. Without a mesh the result equals `train()`'s (the host loop over the same
     blocks) bit for bit; a member's result depends on its batch (size, split) only through float32
     rounding (see DEVELOPERS.md)."""
+    env = unwrap(env)  # an env through FiveTupleEnv or a gymnax wrapper trains as the env itself
     blocks = config.blocks()
     static = dataclasses.replace(config, hyper=PPOHyperparams())
     n_active, modes = _schedule(config)
@@ -544,6 +546,7 @@ def train(key, env: Env, bodies, config: PPOConfig = PPOConfig(), *, hyper: PPOH
     approx_kl, clip_fraction, learning_rate), eval_updates (n,), eval_return (B, n) (NaN where fewer
     than two training episodes had ended), final_return (B,) (one deterministic episode of the saved
     controller), episodes (B,), contact_overflow (B,) and env_steps."""
+    env = unwrap(env)
     trainer, args = prepare(key, env, bodies, config, hyper, mesh=mesh)
     result = trainer.run(*args, progress=progress)
     return result.controllers, result.fitness, result.metrics
