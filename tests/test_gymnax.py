@@ -36,7 +36,9 @@ def test_spaces_are_gymnax_boxes_of_the_padded_shapes(env_and_params):
 def test_gymnax_log_wrapper_and_legacy_api_run_an_env(env_and_params):
     """gymnax's own LogWrapper (as PureJaxRL uses it) counts episodes of an Env unchanged, and gymnax's
     LegacyStepAPIWrapper gives the same five values as FiveTupleEnv."""
-    env, params = env_and_params
+    # LogWrapper keeps float32 counters, so it wraps a float32 env (a float64 env's rewards are float64)
+    env = misco_jax.make("Walker-v0", precision="float32")
+    params = env.make_params(BODY)
     logged = LogWrapper(env)
     obs, state = logged.reset(jax.random.PRNGKey(0), params)
     action = jnp.full(env.action_size, 1.6, env.dtype)
