@@ -8,8 +8,7 @@ import numpy as np
 from misco_jax.envs.env import Env, layout_for_offset
 from misco_jax.envs.tasks import default_capacity, draw_goals
 from misco_jax.sim.numerics import with_x64
-from misco_jax.sim.body import compile_object
-from misco_jax.sim.scene import Capacity
+from misco_jax.sim.scene import Capacity, moving_objects
 
 CHUNK = 50  # env steps per compiled call; episodes of any length reuse the one program
 
@@ -88,11 +87,9 @@ def replay(task, body, actions, *, start=None, package_offset=None, goals=None, 
     if env.task.has_package:
         moving = np.transpose(pos[:, env.robot_points:], (0, 2, 1))
         result["package_pos"] = moving
-        result["objects"], p0 = {}, 0
-        for obj in env.world.dynamic_objects:  # EvoGym's global order, each object's own point order
-            m = compile_object(obj.grid, obj.connections).n_points
-            result["objects"][obj.name] = moving[:, :, p0:p0 + m]
-            p0 += m
+        result["objects"] = {  # EvoGym's global order, each object in its own point order
+            m.obj.name: moving[:, :, m.start - env.robot_points:m.start - env.robot_points + m.topo.n_points]
+            for m in moving_objects(env.world, env.capacity)}
     if outs and series("overflow", None).any():
         raise RuntimeError("a cell box spanned more voxels than the contact window holds (a cell stretched "
                            "to about four times its size); results would not be exact. Replay again with "

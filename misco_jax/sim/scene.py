@@ -166,42 +166,61 @@ def moving_cells(topo: ObjectTopology) -> np.ndarray:
     return ~immobile_points(topo)[topo.cell_points].all(axis=1)
 
 
+@dataclasses.dataclass(frozen=True)
+class MovingObject:
+    """A movable object of a world, its topology and the index of its first point in the state (after
+    the robot's capacity of points), the one place that lays the movable objects out."""
+
+    obj: PlacedObject
+    topo: ObjectTopology
+    start: int
+    index: int  # its object number in contact (the robot is 0)
+
+
+def moving_objects(spec: WorldSpec, capacity: Capacity) -> list[MovingObject]:
+    """The world's movable objects in EvoGym's global order, laid out after the robot's points."""
+    out, start = [], capacity.points
+    for i, o in enumerate(spec.dynamic_objects):
+        topo = compile_object(o.grid, o.connections)
+        out.append(MovingObject(o, topo, start, i + 1))
+        start += topo.n_points
+    return out
+
+
 def build_terrain(spec: WorldSpec, capacity: Capacity = Capacity()) -> Terrain:
     """The terrain tables of a world: its all-fixed objects, then the all-fixed surface cells of the objects
     that mix fixed and moving cells (whose points are part of the state, after the robot's)."""
     statics0 = spec.static_objects
-    dyn0 = spec.dynamic_objects
-    dyn_topos = [compile_object(o.grid, o.connections) for o in dyn0]
-    mixed = [(o, t) for o, t in zip(dyn0, dyn_topos) if immobile_points(t).any()]
+    moving = moving_objects(spec, capacity)
     topos = [compile_object(o.grid, o.connections) for o in statics0]
     cell_points, side_surface, _ = _terrain_surface_tables(statics0, topos)
     n_static = sum(t.n_points for t in topos)
-    pm = capacity.points + sum(t.n_points for t in dyn_topos)
+    pm = capacity.points + sum(m.topo.n_points for m in moving)
     cell_ids = cell_points.astype(np.int64) + pm
     cell_object = np.concatenate([np.full(int(t.cell_surface.sum()), 1000 + i) for i, t in enumerate(topos)]
                                  + [np.zeros(0, np.int64)])
-    # the mixed objects' fixed surface cells: positions from their start (frozen), ids their mobile ones
-    mobile0, base = {}, capacity.points
-    for o, t in zip(dyn0, dyn_topos):
-        mobile0[o.name] = base
-        base += t.n_points
-    extra_points, extra = [], n_static
-    for j, (o, t) in enumerate(mixed):
+    # the mixed objects' fixed surface cells: positions from their start (frozen), ids their mobile ones;
+    # their points follow the static objects' in the terrain's point table
+    mixed, base = [], n_static
+    for m in moving:
+        if not immobile_points(m.topo).any():
+            continue
+        t = m.topo
         keep = t.cell_surface & ~moving_cells(t)
-        cell_points = np.concatenate([cell_points, (t.cell_points[keep] + extra).astype(np.int32)])
+        cell_points = np.concatenate([cell_points, (t.cell_points[keep] + base).astype(np.int32)])
         side_surface = np.concatenate([side_surface, t.cell_side_surface[keep]])
-        cell_ids = np.concatenate([cell_ids, t.cell_points[keep] + mobile0[o.name]])
-        cell_object = np.concatenate([cell_object, np.full(int(keep.sum()), 1 + dyn0.index(o))])
-        extra_points.append((o, t, keep))
-        extra += t.n_points
-    static_points = np.concatenate([np.ones(n_static, bool)] + [np.zeros(t.n_points, bool) for _, t, _ in extra_points])
+        cell_ids = np.concatenate([cell_ids, t.cell_points[keep] + m.start])
+        cell_object = np.concatenate([cell_object, np.full(int(keep.sum()), m.index)])
+        mixed.append((m.obj, t, keep))
+        base += t.n_points
+    static_points = np.concatenate([np.ones(n_static, bool)] + [np.zeros(t.n_points, bool) for _, t, _ in mixed])
     points, lo, hi, occ, dyn = [], [], [], [], []
     for layout in spec.layouts:
         statics = [o for o in layout if o.is_static]
         pos = np.concatenate([np.zeros((0, 2))] + [t.positions(o.x, o.y) for o, t in zip(statics, topos)]
-                             + [t.positions(o.x, o.y) for o, t, _ in extra_points])
+                             + [t.positions(o.x, o.y) for o, t, _ in mixed])
         _, _, xy = _terrain_surface_tables(statics, topos)
-        for o, t, keep in extra_points:
+        for o, t, keep in mixed:
             rc = t.cell_rc[keep]
             xy = np.concatenate([xy, np.stack([o.x + rc[:, 1], o.y + (o.grid.shape[0] - 1 - rc[:, 0])], axis=1)])
         corners = pos[cell_points]
@@ -238,7 +257,8 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
     """Validate a body and lay it out, with the task's movable objects, as padded numpy arrays."""
     grid = as_body_grid(body, (capacity.height, capacity.width))
     robot = compile_object(grid)
-    dyn_topos = [compile_object(o.grid, o.connections) for o in spec.dynamic_objects]
+    moving = moving_objects(spec, capacity)
+    dyn_topos = [m.topo for m in moving]
     pr, er, cr = capacity.points, capacity.edges, capacity.cells
     if robot.n_points > pr or robot.n_edges > er:  # cannot happen for connected bodies; kept as a guard
         raise ValueError(f"body needs {robot.n_points} points / {robot.n_edges} edges, over the capacity")
@@ -277,12 +297,10 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
 
     put(robot, 0, 0, 0, np.ones(robot.n_cells, bool), 0)
     edge_act[: robot.n_edges] = robot.edge_actuators
-    p0, e0, c0 = pr, er, cr
-    dyn_starts = []
-    for j, (t, cells) in enumerate(zip(dyn_topos, dyn_cells)):
-        c = put(t, p0, e0, c0, cells, j + 1)
-        dyn_starts.append(p0)
-        p0, e0, c0 = p0 + t.n_points, e0 + t.n_edges, c0 + c
+    e0, c0 = er, cr
+    for m, cells in zip(moving, dyn_cells):
+        c = put(m.topo, m.start, e0, c0, cells, m.index)
+        e0, c0 = e0 + m.topo.n_edges, c0 + c
 
     point_edges = np.zeros((pm, POINT_DEGREE), dtype=np.int32)
     point_sign = np.zeros((pm, POINT_DEGREE))
@@ -297,7 +315,7 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
     # the rigid clamp runs over every rigid cell of every object in global order (model §3.6): the
     # robot's, then the movable objects' (rigid packages, beams, blocks); objects share no points, so
     # their items fill the same waves
-    items = [robot.rigid_items] + [t.rigid_items + p0 for t, p0 in zip(dyn_topos, dyn_starts)]
+    items = [robot.rigid_items] + [m.topo.rigid_items + m.start for m in moving]
     items = np.concatenate(items).reshape(-1, 2)
     waves = rigid_waves(items)
     n_waves = int(waves.max()) + 1 if len(waves) else 0
