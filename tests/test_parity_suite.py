@@ -39,12 +39,6 @@ def _errors(ref, got):
         r[f"obj:{n}"] = np.abs(got["objects"][n][:51] - ref[f"object_pos__{n}"][:51]).max()
     if names:
         r["obj_short"] = max(r[f"obj:{n}"] for n in names)
-        # Traverser-v0's block_5 lands on the pit floor asymmetrically in misco-jax at step 9, where EvoGym
-        # keeps it mirror-symmetric (DEVELOPERS.md, "The whole EvoGym suite"), the same for every body;
-        # from about step 35 the difference reaches the blocks stacked next to it. Before step 9 every
-        # block agrees; the robot agrees over the 50 steps
-        if str(ref["task"]) == "Traverser-v0":
-            r["obj_short"] = max(np.abs(got["objects"][n][:9] - ref[f"object_pos__{n}"][:9]).max() for n in names)
     return r
 
 
@@ -86,6 +80,20 @@ def test_every_object_of_a_large_scene_is_returned():
     assert sorted(got["objects"]) == sorted(str(n) for n in ref["object_names"])  # 27 blocks
     for n in ref["object_names"]:
         assert got["objects"][str(n)].shape[1:] == ref[f"object_pos__{n}"].shape[1:]
+
+
+def test_contact_forces_are_added_in_evogyms_order_bit_for_bit():
+    # EvoGym's own float64 positions (tests/data/make_evogym_bits.py). block_5's bottom points each get
+    # several contact forces per substep; EvoGym adds each hit as six updates (P, a, b for the normal
+    # and damping, then for the friction) and both directions of a cell pair one after the other. In
+    # the order [every P | every a | every b] block_5 differed in the last bit from the first step.
+    bits = np.load(os.path.join(DATA, "evogym_bits.npz"))
+    ref = np.load(os.path.join(DATA, "parity_suite", str(bits["case"]) + ".npz"))
+    steps = bits["block_5"].shape[0] - 1
+    got = misco_jax.replay(str(ref["task"]), ref["body"], ref["actions"][:steps])
+    np.testing.assert_array_equal(got["objects"]["block_5"], bits["block_5"])
+    # the robot too, until its first self-contact among several hits (the tree walk's order, README)
+    np.testing.assert_array_equal(got["robot_pos"][:8], bits["robot"][:8])
 
 
 def test_fixed_corners_of_a_soft_bridge_stay_put_and_the_rest_sags():
@@ -159,9 +167,9 @@ REFERENCE = os.environ.get("MISCO_PARITY_DIR", os.path.join(os.path.dirname(__fi
                                                             "reference"))
 FULL = sorted(glob.glob(os.path.join(REFERENCE, "evogym-trajectories*", "*.npz")))
 STRICT_MEDIANS = {"pos_short": 1e-6, "obs_short": 1e-5, "obj_short": 1e-5, "reward": 1e-4}
-# measured misses (README, "Parity"): long resting-contact episodes whose last-bit differences (EvoGym's
-# contact summation order) grow after hundreds of steps, and Traverser's bouncing block_5
-KNOWN = {("ObstacleTraverser-v1", "reward"), ("Carrier-v1", "reward"), ("Traverser-v0", "obj_short")}
+# measured misses (README, "Parity"): long resting-contact episodes whose last-bit differences (the order
+# of EvoGym's bounding-box tree walk over cell pairs, not reproduced) grow after hundreds of steps
+KNOWN = {("ObstacleTraverser-v1", "reward"), ("Carrier-v1", "reward")}
 
 
 def _full_tasks():
@@ -174,9 +182,6 @@ def test_full_replay_meets_the_strict_medians(task):
     if not FULL:
         pytest.skip(f"no recorded cases under {REFERENCE} (set MISCO_PARITY_DIR)")
     rows = [_errors(ref, _replay(ref)) for ref in (np.load(p) for p in FULL if os.path.basename(p).startswith(task + "__"))]
-    if str(task) == "Traverser-v0":  # over the 50 steps, not the CI subset's first 8
-        for r in rows:
-            r["obj_short"] = max(v for k, v in r.items() if k.startswith("obj:"))
     missed = []
     for key, limit in STRICT_MEDIANS.items():
         vals = [r[key] for r in rows if key in r]

@@ -139,7 +139,8 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objec
     n_ds = candidates.shape[0] - n_dd
     iu, ju = np.triu_indices(cd, k=1)
     # overlap is symmetric, so unordered pairs are compacted ([dynamic-dynamic | dynamic-terrain])
-    # and each kept pair is then used in both directions, (M, Rf) and (Rf, M)
+    # and each kept pair is then used in both directions, (M, Rf) right before (Rf, M), as EvoGym
+    # resolves a leaf pair of its tree walk (the order decides the last bits of each point's sum)
     half = pairs // 2
     sel, n_unordered = compact(candidates, half)
     uvalid = jnp.arange(half) < n_unordered
@@ -150,10 +151,10 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objec
     second = jnp.where(is_dd, jnp.asarray(ju, dtype=jnp.int32)[k_dd], sid.reshape(-1)[k_ds] + cd)
     same_object = all_objects[first] == all_objects[second]  # self-contact counts twice (model §4.2)
     w_half = jnp.where(uvalid, jnp.where(same_object, 2.0, 1.0), 0.0).astype(dtype)
-    m_cell = jnp.concatenate([first, second])
-    r_cell = jnp.concatenate([second, first])
-    weight = jnp.concatenate([w_half, w_half])
-    pvalid = jnp.concatenate([uvalid, uvalid])
+    m_cell = jnp.stack([first, second], 1).reshape(-1)
+    r_cell = jnp.stack([second, first], 1).reshape(-1)
+    weight = jnp.stack([w_half, w_half], 1).reshape(-1)
+    pvalid = jnp.stack([uvalid, uvalid], 1).reshape(-1)
     n_pairs = 2 * n_unordered
 
     # stage 2: each corner P of M tested against cell Rf (shared corners skipped, closed inside test)
@@ -250,11 +251,13 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objec
     fric = mul(fric * n_mag[:, None], tanh(xi / mu_n)[:, None])
     live = active[:, None]
     wa = w[:, None]
-    f_p = jnp.where(live, wa * ((normal + damp_p) + fric), 0.0)
-    f_a = jnp.where(live, -wa * ((normal / 2 + damp_a / 2) + fric / 2), 0.0)
-    f_b = jnp.where(live, -wa * ((normal / 2 + damp_b / 2) + fric / 2), 0.0)
-    ids = jnp.concatenate([pid, a_id, b_id])
-    forces = jnp.concatenate([f_p, f_a, f_b])
+    # EvoGym adds each hit's forces as six updates, in this order: P += N + D_P, a -= N/2 + D_a/2,
+    # b -= N/2 + D_b/2, then P += T, a -= T/2, b -= T/2. XLA-CPU's scatter applies its updates in
+    # order, so it adds them so (a GPU's atomic scatter-add makes no promise of order)
+    parts = [(normal + damp_p, wa), (normal / 2 + damp_a / 2, -wa), (normal / 2 + damp_b / 2, -wa),
+             (fric, wa), (fric / 2, -wa), (fric / 2, -wa)]
+    forces = jnp.stack([jnp.where(live, s * v, 0.0) for v, s in parts], 1).reshape(-1, 2)
+    ids = jnp.stack([pid, a_id, b_id, pid, a_id, b_id], 1).reshape(-1)
     contact = jnp.zeros((pm, 2), dtype).at[ids].add(forces, mode="drop")  # terrain ids are >= pm
     return contact, (n_pairs > pairs) | (n_hits > contacts), n_pairs, n_hits
 
