@@ -78,9 +78,11 @@ def make_runner(env, steps_per_call: int, devices: int = 1):
     return jax.jit(run, donate_argnums=(1,))
 
 
-def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, seed: int, devices: int = 1):
+def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, seed: int, devices: int = 1,
+                  per_call: int | None = None):
     """Compile the batched rollout, split over `devices` host devices; returns (compile seconds, a
-    function timing one measurement: (seconds, env steps))."""
+    function timing one measurement: (seconds, env steps)). `per_call` env steps per compiled call
+    (default: 50, or fewer so that a call stays ~20k env steps)."""
     env = misco_jax.make(task, precision=precision)
     body_list = [bodies[i % len(bodies)] for i in range(batch)]
     params = env.make_batch_params(body_list)
@@ -91,7 +93,8 @@ def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, see
         local = jax.local_devices()[:devices]
         keys, states, params = shard_batch(keys, 0, local), shard_batch(states, 0, local), shard_batch(
             params, env.batch_axes(), local)
-    per_call = max(1, min(50, 20_000 // batch))  # env steps per compiled call: a call stays ~20k env steps
+    if per_call is None:
+        per_call = max(1, min(50, 20_000 // batch))  # env steps per compiled call: a call stays ~20k env steps
     calls = max(1, -(-steps // per_call))
     runner = make_runner(env, per_call, devices)
     t0 = time.perf_counter()
@@ -198,6 +201,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--bodies", default=None, help="JSON list of bodies, or a .json file holding one")
     ap.add_argument("--steps", type=int, default=200, help="env steps timed per env (at least)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--steps-per-call", type=int, default=None,
+                    help="env steps per compiled call (default 50, fewer above batch 400); the slow large scenes "
+                         "(BridgeWalker, CaveCrawler, Traverser) need fewer for a row to fit its --seconds")
     ap.add_argument("--repeats", type=int, default=3,
                     help="alternating measurements of misco-jax and EvoGym; medians are reported")
     ap.add_argument("--seconds", type=float, default=10.0,
@@ -215,6 +221,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-record", action="store_true", help="do not write benchmarks/results/")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
+    if a.steps_per_call is not None and a.steps_per_call <= 0:
+        ap.error("--steps-per-call must be positive")
     if a.steps <= 0 or a.repeats <= 0 or a.processes <= 0 or a.seconds < 0 or any(b <= 0 for b in a.batch):
         ap.error("--steps, --repeats, --processes and --batch must be positive, --seconds not negative")
     if any(b < a.processes for b in a.batch):
@@ -243,7 +251,7 @@ def main(argv=None) -> dict:
         for batch, precision in runs:
             if a.processes == 1:
                 compile_s, measure = prepare_misco(task, batch, precision, bodies, a.steps, a.seed,
-                                                          a.devices)
+                                                   a.devices, a.steps_per_call)
             else:
                 compile_s, measure = prepare_processes(task, batch, precision, bodies, a.steps, a.seed,
                                                               a.processes)
@@ -260,6 +268,7 @@ def main(argv=None) -> dict:
                    "machine": machine_name(), "fma": fma, "devices": a.devices,
                    "processes": a.processes, "env_steps_per_s": statistics.median(ours),
                    "compile_s": compile_s, "timed_s": wall, "timed_env_steps": counted, "repeats": a.repeats,
+                   "steps_per_call": a.steps_per_call,
                    "env_steps_per_s_all": ours}
             if theirs:
                 row["evogym_env_steps_per_s"] = statistics.median(theirs)
