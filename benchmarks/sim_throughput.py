@@ -78,11 +78,16 @@ def make_runner(env, steps_per_call: int, devices: int = 1):
     return jax.jit(run, donate_argnums=(1,))
 
 
+def default_per_call(batch: int) -> int:
+    """Env steps per compiled call: 50, or fewer so that a call stays ~20k env steps."""
+    return max(1, min(50, 20_000 // batch))
+
+
 def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, seed: int, devices: int = 1,
                   per_call: int | None = None):
     """Compile the batched rollout, split over `devices` host devices; returns (compile seconds, a
     function timing one measurement: (seconds, env steps)). `per_call` env steps per compiled call
-    (default: 50, or fewer so that a call stays ~20k env steps)."""
+    (default: `default_per_call`)."""
     env = misco_jax.make(task, precision=precision)
     body_list = [bodies[i % len(bodies)] for i in range(batch)]
     params = env.make_batch_params(body_list)
@@ -93,8 +98,7 @@ def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, see
         local = jax.local_devices()[:devices]
         keys, states, params = shard_batch(keys, 0, local), shard_batch(states, 0, local), shard_batch(
             params, env.batch_axes(), local)
-    if per_call is None:
-        per_call = max(1, min(50, 20_000 // batch))  # env steps per compiled call: a call stays ~20k env steps
+    per_call = per_call or default_per_call(batch)
     calls = max(1, -(-steps // per_call))
     runner = make_runner(env, per_call, devices)
     t0 = time.perf_counter()
@@ -119,9 +123,9 @@ def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, see
     return compile_s, measure
 
 
-def _process_main(conn, task, batch, precision, bodies, steps, seed):
+def _process_main(conn, task, batch, precision, bodies, steps, seed, per_call):
     """One process of a --processes run: compile, then time a measurement whenever the parent asks."""
-    compile_s, measure = prepare_misco(task, batch, precision, bodies, steps, seed)
+    compile_s, measure = prepare_misco(task, batch, precision, bodies, steps, seed, per_call=per_call)
     conn.send(compile_s)
     while True:
         msg = conn.recv()
@@ -130,7 +134,8 @@ def _process_main(conn, task, batch, precision, bodies, steps, seed):
         conn.send(measure(msg))
 
 
-def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int, seed: int, processes: int):
+def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int, seed: int, processes: int,
+                      per_call: int | None = None):
     """The batch split over `processes` spawned processes; returns (compile s, measure -> (seconds, steps)).
 
     Each process gets its own seed offset, so the processes do not replay identical random actions."""
@@ -140,7 +145,8 @@ def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int,
     pipes, procs = [], []
     for i, share in enumerate(shares):
         parent, child = context.Pipe()
-        proc = context.Process(target=_process_main, args=(child, task, share, precision, bodies, steps, seed + i),
+        proc = context.Process(target=_process_main,
+                               args=(child, task, share, precision, bodies, steps, seed + i, per_call),
                                daemon=True)
         proc.start()
         pipes.append(parent)
@@ -203,7 +209,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--steps-per-call", type=int, default=None,
                     help="env steps per compiled call (default 50, fewer above batch 400); the slow large scenes "
-                         "(BridgeWalker, CaveCrawler, Traverser) need fewer for a row to fit its --seconds")
+                         "(BridgeWalker, CaveCrawler, Traverser, Climber-v1) need fewer for a row to fit its --seconds")
     ap.add_argument("--repeats", type=int, default=3,
                     help="alternating measurements of misco-jax and EvoGym; medians are reported")
     ap.add_argument("--seconds", type=float, default=10.0,
@@ -254,7 +260,7 @@ def main(argv=None) -> dict:
                                                    a.devices, a.steps_per_call)
             else:
                 compile_s, measure = prepare_processes(task, batch, precision, bodies, a.steps, a.seed,
-                                                              a.processes)
+                                                       a.processes, a.steps_per_call)
             ours, theirs, wall, counted = [], [], 0.0, 0
             for _ in range(a.repeats):  # alternate, so that load on the shared machine hits both alike
                 seconds, steps = measure(per_repeat)
@@ -268,7 +274,7 @@ def main(argv=None) -> dict:
                    "machine": machine_name(), "fma": fma, "devices": a.devices,
                    "processes": a.processes, "env_steps_per_s": statistics.median(ours),
                    "compile_s": compile_s, "timed_s": wall, "timed_env_steps": counted, "repeats": a.repeats,
-                   "steps_per_call": a.steps_per_call,
+                   "steps_per_call": a.steps_per_call or default_per_call(batch // a.processes),
                    "env_steps_per_s_all": ours}
             if theirs:
                 row["evogym_env_steps_per_s"] = statistics.median(theirs)
