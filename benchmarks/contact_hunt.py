@@ -8,9 +8,10 @@ Bodies come from EvoGym's `sample_robot` rules (seeded). Each body gets uniform 
 length (max_steps; no early termination here, so every substep a body could reach is visited).
 
 For every substep the script records what contact needed (`misco_jax.sim.physics.contact_demand`:
-directed cell pairs, corner hits and the widest cell box in voxels) against what each tier of the
-contact narrow phase holds: the fast buffers, the full ones, and the last tier, which holds every
-candidate by construction. It also replays every body with `misco_jax.replay` (which stops at
+directed cell pairs, corner hits and the widest cell box in voxels) against what the contact narrow
+phase holds: one chunk of `Capacity.pairs` pairs and `contacts` hits (a substep past it runs more
+chunks, with the same results), and the terrain window (a cell box spanning more than `window - 2`
+voxels would raise `info["contact_overflow"]`; nothing else can). It also replays every body with `misco_jax.replay` (which stops at
 EvoGym's termination) and counts the replays that raise: there must be none. With --json the last
 line is one JSON object; rows are merged into benchmarks/results/contact_hunt.json."""
 from __future__ import annotations
@@ -42,7 +43,7 @@ def held_actions(rng: np.random.Generator, steps: int, n_act: int) -> np.ndarray
 
 def demand_program(env):
     """Per body: the maximum over every substep of (pairs, hits, span), and whether any substep
-    overflowed the fast or the full buffers, its window, or (impossible by construction) the last tier."""
+    needed more than one contact chunk, or spanned more voxels than the terrain window holds."""
     cap = env.capacity
 
     def one_body(params, actions):
@@ -62,10 +63,8 @@ def demand_program(env):
                     pairs=jnp.maximum(stats["pairs"], jnp.where(live, pairs, 0)),
                     hits=jnp.maximum(stats["hits"], jnp.where(live, hits, 0)),
                     span=jnp.maximum(stats["span"], jnp.where(live, span, 0)),
-                    past_fast=stats["past_fast"] + (live & ((pairs > cap.fast_pairs) | (hits > cap.fast_contacts)
-                                                            | (span > cap.window - 2))),
-                    past_full=stats["past_full"] + (live & ((pairs > cap.pairs) | (hits > cap.contacts)
-                                                            | (span > cap.window - 2))),
+                    past_chunk=stats["past_chunk"] + (live & ((pairs > cap.pairs) | (hits > cap.contacts))),
+                    past_window=stats["past_window"] + (live & (span > cap.window - 2)),
                     overflow=stats["overflow"] | (live & overflow),
                     substeps=stats["substeps"] + live)
                 keep = aborted | unstable
@@ -78,7 +77,7 @@ def demand_program(env):
             return (sim2, stats), None
 
         zero = jnp.int32(0)
-        stats = dict(pairs=zero, hits=zero, span=zero, past_fast=zero, past_full=zero,
+        stats = dict(pairs=zero, hits=zero, span=zero, past_chunk=zero, past_window=zero,
                      overflow=jnp.array(False), substeps=zero)
         (_, stats), _ = jax.lax.scan(env_step, (state.sim, stats), actions)
         return stats
@@ -105,11 +104,10 @@ def hunt(task: str, bodies, actions) -> dict:
             "substeps": int(stats["substeps"].sum()),
             "max_pairs": int(stats["pairs"].max()), "max_hits": int(stats["hits"].max()),
             "max_span": int(stats["span"].max()),
-            "substeps_past_fast": int(stats["past_fast"].sum()), "substeps_past_full": int(stats["past_full"].sum()),
+            "substeps_past_one_chunk": int(stats["past_chunk"].sum()),
+            "substeps_past_window": int(stats["past_window"].sum()),
             "overflow": int(stats["overflow"].sum()), "replay_raised": len(raised), "raised": raised[:5],
-            "capacity": {"fast_pairs": cap.fast_pairs, "fast_contacts": cap.fast_contacts, "pairs": cap.pairs,
-                         "contacts": cap.contacts, "window": cap.window,
-                         "last_window": physics.exhaustive_window(cap)}}
+            "capacity": {"pairs": cap.pairs, "contacts": cap.contacts, "window": cap.window}}
 
 
 def main(argv=None) -> dict:
@@ -141,15 +139,15 @@ def main(argv=None) -> dict:
         row = hunt(task, bodies, actions)
         rows.append(row)
         print(f"{task:18s} bodies {row['bodies']:3d}  substeps {row['substeps']:9d}  max pairs {row['max_pairs']:4d}  "
-              f"hits {row['max_hits']:4d}  span {row['max_span']}  past fast {row['substeps_past_fast']:6d}  "
-              f"past full {row['substeps_past_full']:4d}  overflow {row['overflow']}  replay raised {row['replay_raised']}",
+              f"hits {row['max_hits']:4d}  span {row['max_span']}  past one chunk {row['substeps_past_one_chunk']:6d}  "
+              f"past window {row['substeps_past_window']}  overflow {row['overflow']}  replay raised {row['replay_raised']}",
               flush=True)
         for msg in row["raised"]:
             print("   ", msg)
     summary = {"bodies": sum(r["bodies"] for r in rows), "tasks": len(rows), "seed": args.seed,
                "substeps": sum(r["substeps"] for r in rows),
-               "substeps_past_fast": sum(r["substeps_past_fast"] for r in rows),
-               "substeps_past_full": sum(r["substeps_past_full"] for r in rows),
+               "substeps_past_one_chunk": sum(r["substeps_past_one_chunk"] for r in rows),
+               "substeps_past_window": sum(r["substeps_past_window"] for r in rows),
                "overflow": sum(r["overflow"] for r in rows), "replay_raised": sum(r["replay_raised"] for r in rows),
                "max_pairs": max(r["max_pairs"] for r in rows), "max_hits": max(r["max_hits"] for r in rows),
                "max_span": max(r["max_span"] for r in rows), "seconds": round(time.perf_counter() - t0, 1),

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -12,13 +11,14 @@ import misco_jax
 import jax
 import numpy as np
 
-from misco_jax.envs.tasks import TASKS, default_capacity
+from misco_jax.envs.tasks import TASKS
 from misco_jax.io import atomic_write_json
 from misco_jax.rl.config import PROTOCOLS, PPOConfig, PPOHyperparams
 from misco_jax.rl.controller import LoadedController, closed_loop_returns, export_controller, save_controller
 from misco_jax.rl.ppo import train
 from misco_jax.runtime import configure_command_line
 from misco_jax.sim.body import as_body_grid
+from misco_jax.sim.scene import Capacity
 from misco_jax.sharding import population_mesh
 
 
@@ -71,7 +71,7 @@ def main(argv=None) -> list[dict]:
         build_parser().error(str(e))
     height = max(5, *(b.shape[0] for b in bodies))
     width = max(5, *(b.shape[1] for b in bodies))
-    env = misco_jax.make(args.task, dataclasses.replace(default_capacity(args.task), height=height, width=width))
+    env = misco_jax.make(args.task, Capacity(height=height, width=width))
     members = [(bi, seed) for bi in range(len(bodies)) for seed in args.seeds]
     try:
         env_params = env.make_batch_params([bodies[bi] for bi, _ in members])

@@ -61,15 +61,14 @@ def test_vmap_equals_one_at_a_time(env, bodies):
         np.testing.assert_allclose(ret_b[i], ret, rtol=0, atol=1e-9)
 
 
-def test_contact_buffer_tiers_change_speed_not_results(env, bodies):
-    """The fast contact buffers fall back to full capacity for a whole batch when any env overflows
-    them, and full capacity to the last tier (every candidate, a wider terrain window): a fast tier and
-    full buffers that nearly always overflow (fast -> full -> last tier in nearly every substep) and the
-    default give the same bits, also under a nested vmap (the population x envs layout of PPO). Ten
-    steps: a pass of the last tier costs tens of substeps of this batch."""
+def test_contact_chunks_change_speed_not_results(env, bodies):
+    """The narrow phase runs in chunks of `Capacity.pairs` directed pairs and `contacts` hits until
+    every pair and hit is done: chunks of 4 pairs and 1 hit (many chunks in nearly every substep, each
+    hit its own) and the default give the same bits, also under a nested vmap (the population x envs
+    layout of PPO), where the loop runs until the busiest env of both axes is done."""
     params = env.make_batch_params(bodies[:8])
     want = _rollout(env, params, 10, batched=True)
-    other = misco_jax.make(TASK, capacity=Capacity(fast_pairs=4, fast_contacts=1, pairs=8, contacts=2))
+    other = misco_jax.make(TASK, capacity=Capacity(pairs=4, contacts=1))
     for got, ref in zip(_rollout(other, other.make_batch_params(bodies[:8]), 10, batched=True), want):
         np.testing.assert_array_equal(got, ref)
     axes = env.batch_axes()

@@ -112,18 +112,20 @@ def test_rigid_clamp_waves_equal_the_sequential_loop():
     assert rigid_waves(topo.rigid_items).max() + 1 == int(params.body.n_waves)
 
 
-def test_compact_returns_the_first_true_indices_in_order():
+def test_compact_returns_the_true_indices_of_a_rank_range_in_order():
     rng = np.random.default_rng(3)
-    # the last three use the binary search for words (size x words >= physics.SEARCH_FROM), as the last
-    # contact tier does (11,600 corner tests into as many slots for a 5x5 body)
+    # the last three use the binary search for words (size x words >= physics.SEARCH_FROM), as
+    # contact_demand's single chunk does (11,600 corner tests into as many slots for a 5x5 body)
     cases = [(700, 96, 0.12), (700, 96, 0.5), (768, 48, 0.03), (37, 64, 0.6), (64, 10, 0.0), (33, 40, 1.0),
              (2900, 1450, 0.1), (11600, 11600, 0.02), (4100, 4100, 1.0)]
+    compact = jax.jit(jax.vmap(physics.compact, in_axes=(0, None, 0)), static_argnums=1)
     for n, size, p in cases:
         masks = rng.random((6, n)) < p
-        idx, count = jax.jit(jax.vmap(lambda m: physics.compact(m, size)))(jnp.asarray(masks))
-        for m, got, k in zip(masks, np.asarray(idx), np.asarray(count)):
-            want = np.flatnonzero(m)[:size]
-            assert k == m.sum()  # the true count, also past the capacity (the overflow test reads it)
+        starts = np.array([0, 0, 1, size, 3 * size + 5, n])  # chunks from the first, later, past the end
+        idx, count = compact(jnp.asarray(masks), size, jnp.asarray(starts, jnp.int32))
+        for m, s0, got, k in zip(masks, starts, np.asarray(idx), np.asarray(count)):
+            want = np.flatnonzero(m)[s0:s0 + size]
+            assert k == m.sum()  # the true count, whatever the chunk (the chunk loop reads it)
             np.testing.assert_array_equal(got[:len(want)], want)
             assert np.all(got[len(want):] == 0)
 
@@ -162,9 +164,10 @@ def test_reach_filter_drops_only_pairs_without_contacts():
             for dd in (c["dd_mask"], unfiltered):
                 cand = jnp.concatenate([dd, ds])
                 n = cand.shape[0]
+                zero = jnp.zeros((), jnp.int32)
                 out.append(physics._narrow_phase(cand, sid, c["cell_corners"], c["all_cells"], c["all_sides"],
-                                                 c["all_objects"], fd, n_dd=dd.shape[0], win=cap.window, pairs=2 * n,
-                                                 contacts=8 * n)[0])
+                                                 c["all_objects"], fd, jnp.zeros_like(fd), zero, zero,
+                                                 n_dd=dd.shape[0], win=cap.window, pairs=2 * n, contacts=8 * n)[0])
             return out[0], out[1], jnp.sum(unfiltered) - jnp.sum(c["dd_mask"])
 
         f = jax.jit(jax.vmap(jax.vmap(both, in_axes=(0, 0, None))))

@@ -11,7 +11,7 @@ from flax import struct
 
 from misco_jax.envs import observations as ob
 from misco_jax.envs.compat import box
-from misco_jax.envs.tasks import INSTABILITY_PENALTY, Snapshot, TaskSpec, catcher_layout, default_capacity, get_task
+from misco_jax.envs.tasks import INSTABILITY_PENALTY, Snapshot, TaskSpec, catcher_layout, get_task
 from misco_jax.sim.numerics import mul, with_x64
 from misco_jax.sim.physics import SimState, env_substeps
 from misco_jax.sim.scene import Capacity, SimBody, Terrain, build_terrain, compile_body_arrays
@@ -265,9 +265,9 @@ class Env:
 
 
 def make(task: str, capacity: Capacity | None = None, precision: str = "float64") -> Env:
-    """An environment for an EvoGym task name (e.g. 'Walker-v0'); the capacity defaults to the task's
-    (`tasks.default_capacity`: a 5x5 body, larger contact buffers for soft terrain and many blocks)."""
-    return Env(task, capacity or default_capacity(task), precision)
+    """An environment for an EvoGym task name (e.g. 'Walker-v0'); the capacity defaults to `Capacity()`
+    (a 5x5 body) for every task."""
+    return Env(task, capacity or Capacity(), precision)
 
 
 def layout_for_offset(env: Env, offset) -> int:

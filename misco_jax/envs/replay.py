@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from misco_jax.envs.env import Env, layout_for_offset
-from misco_jax.envs.tasks import default_capacity, draw_goals
+from misco_jax.envs.tasks import draw_goals
 from misco_jax.sim.numerics import with_x64
 from misco_jax.sim.scene import Capacity, moving_objects
 
@@ -42,7 +42,7 @@ def replay(task, body, actions, *, start=None, package_offset=None, goals=None, 
     fixes BidirectionalWalker-v0's goal list (voxel x positions, as a recorded case stores them); other
     tasks take none.
     It runs with JAX's 64-bit types on (`with_x64`), so it works whether or not the caller enabled x64."""
-    env = Env(task, capacity or default_capacity(task), precision)
+    env = Env(task, capacity or Capacity(), precision)
     if goals is not None and env.task.init_memo is not draw_goals:
         raise ValueError(f"{task} draws no goals at reset, so replay takes no goals=")
     params = env.make_params(body, start=start)
@@ -91,7 +91,7 @@ def replay(task, body, actions, *, start=None, package_offset=None, goals=None, 
             m.obj.name: moving[:, :, m.start - env.robot_points:m.start - env.robot_points + m.topo.n_points]
             for m in moving_objects(env.world, env.capacity)}
     if outs and series("overflow", None).any():
-        raise RuntimeError("a cell box spanned more voxels than the contact window holds (a cell stretched "
-                           "to about four times its size); results would not be exact. Replay again with "
+        raise RuntimeError("a cell box spanned more voxels than the contact window holds (a cell box over "
+                           "twice a voxel wide; the clamps hold a cell to about 0.18); results would not be exact. Replay again with "
                            "a larger Capacity(window=...)")
     return result

@@ -14,7 +14,7 @@ from flax import struct
 
 from misco_jax.envs import observations as ob
 from misco_jax.sim.numerics import mul
-from misco_jax.sim.scene import Capacity, WorldSpec
+from misco_jax.sim.scene import WorldSpec
 from misco_jax.sim.world import load_object, load_world, placed, sort_objects
 
 INSTABILITY_PENALTY = -3.0
@@ -55,9 +55,6 @@ class TaskSpec:
     shape_metrics: bool = False
     # the task's own state (EnvState.memo): Flipper's flip counter by default, BidirectionalWalker's goals
     init_memo: Callable = lambda key, goals=None: jnp.int32(0)
-    # contact buffers of the default capacity (fast_pairs, fast_contacts, pairs, contacts), for scenes
-    # whose contact demand is far above a lone body's; the sizes set only the speed, never the results
-    contact_buffers: tuple | None = None
 
     @property
     def has_package(self) -> bool:
@@ -386,11 +383,6 @@ def _shape_task(name, max_steps, metric):
                     _shape(metric), shape_metrics=True)
 
 
-# soft terrain and many blocks: 100 env steps of one env took 5-18 s at the default buffers (32 / 16, then
-# 64 / 64, most substeps falling through to the last tier) and 0.9-1.7 s at these (measured on the
-# shared cases of BridgeWalker-v0, CaveCrawler-v0, Climber-v1 and Traverser-v0)
-LARGE_SCENE = (256, 256, 512, 1024)
-
 TASKS: dict[str, TaskSpec] = {
     "Walker-v0": TaskSpec("Walker-v0", _file_world("Walker-v0", (1, 1)), 500,
                           lambda s: [s.robot_vcom], lambda s: [], 2, 0, _walker),
@@ -437,31 +429,20 @@ TASKS: dict[str, TaskSpec] = {
                                        1000, lambda s: [s.robot_vcom], _goal_obs, 2, 3, _biwalk,
                                        init_memo=draw_goals),
     "Traverser-v0": TaskSpec("Traverser-v0", _traverser_world, 600, _vcom_ort, lambda s: [s.floor], 3, 11,
-                             _goal_and_fall(5.9), robot_orientation=True, floor_reach=5, contact_buffers=LARGE_SCENE),
+                             _goal_and_fall(5.9), robot_orientation=True, floor_reach=5),
     # objects mixing fixed and soft cells (suite §6 F1): a sagging bridge, a soft cave, soft pipe walls
     "BridgeWalker-v0": TaskSpec("BridgeWalker-v0", _file_world("BridgeWalker-v0", (2, 5)), 500, _vcom_ort,
-                                lambda s: [], 3, 0, _goal_and_fall(6.0, goal_bonus=1.0), robot_orientation=True,
-                                contact_buffers=LARGE_SCENE),
+                                lambda s: [], 3, 0, _goal_and_fall(6.0, goal_bonus=1.0), robot_orientation=True),
     "CaveCrawler-v0": TaskSpec("CaveCrawler-v0", _file_world("CaveCrawler-v0", (1, 2)), 1000,
                                lambda s: [s.robot_vcom], lambda s: [s.floor, s.ceiling], 2, 22,
-                               _goal_and_fall(6.9, goal_bonus=1.0), floor_reach=5, ceiling_reach=5,
-                               contact_buffers=LARGE_SCENE),
+                               _goal_and_fall(6.9, goal_bonus=1.0), floor_reach=5, ceiling_reach=5),
     "Climber-v1": TaskSpec("Climber-v1", _file_world("Climber-v1", (1, 1)), 600, lambda s: [s.robot_vcom],
-                           lambda s: [], 2, 0, _climb(6.5), contact_buffers=LARGE_SCENE),
+                           lambda s: [], 2, 0, _climb(6.5)),
     "Climber-v2": TaskSpec("Climber-v2", _file_world("Climber-v2", (1, 1)), 1000, _vcom_ort,
                            lambda s: [s.ceiling], 3, 7, _climber_v2, robot_orientation=True, ceiling_reach=3),
 }
 
 ALIASES = {"WingspanMaximizer-v0": "WingspanMazimizer-v0"}  # EvoGym registers the misspelling
-
-
-def default_capacity(name: str) -> Capacity:
-    """The capacity `make` and `replay` use for a task: a 5x5 body, and the task's contact buffers."""
-    bufs = get_task(name).contact_buffers
-    if bufs is None:
-        return Capacity()
-    fp, fc, p, c = bufs
-    return Capacity(fast_pairs=fp, fast_contacts=fc, pairs=p, contacts=c)
 
 
 def get_task(name: str) -> TaskSpec:

@@ -5,7 +5,6 @@ import functools
 
 import jax
 import jax.numpy as jnp
-from jax import custom_batching
 import numpy as np
 from flax import struct
 
@@ -66,7 +65,7 @@ def actuation_targets(action: jnp.ndarray, body: SimBody) -> jnp.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------
-# contact (model §4): candidate cell pairs, compacted twice, then the narrow phase
+# contact (model §4): candidate cell pairs, compacted twice, then the narrow phase, in chunks
 
 
 # the two sides of a cell meeting at each corner (TL: top, left; TR: top, right; BR: bottom, right;
@@ -92,17 +91,18 @@ def _pick(values: jnp.ndarray, index: jnp.ndarray) -> jnp.ndarray:
 SEARCH_FROM = 4096  # slots x words from which `compact` finds words by binary search (measured crossover)
 
 
-def compact(mask: jnp.ndarray, size: int):
-    """Indices of the first `size` True entries of a 1-D mask (padded with 0) and the True count.
+def compact(mask: jnp.ndarray, size: int, start=0):
+    """Indices of the True entries of ranks start .. start + size - 1 of a 1-D mask (padded with 0)
+    and the True count.
 
     The mask is packed into 32-bit words; slot k finds its word from the words' running popcounts and
     then the bit by a 5-step binary search on popcounts. Every step is elementwise over the slots, so
     it vectorises; a prefix scan with a scatter (the obvious way) costs ~2.7x more on XLA-CPU, where its
     ~10 levels are each a kernel of their own and the scatter is a scalar loop. Finding each slot's word
-    by comparing it with every word's running count costs slots x words: fine for the fast and full
-    tiers' buffers, but the last tier compacts ~11,600 corner tests into as many slots (~4 M
-    comparisons per env), so from SEARCH_FROM comparisons on the word is found by a binary search
-    (`searchsorted`): the same indices, 30x faster there (105 -> 3.5 ms for 8 envs)."""
+    by comparing it with every word's running count costs slots x words: fine for a contact chunk, but
+    `contact_demand`'s single chunk compacts ~11,600 corner tests into as many slots (~4 M comparisons
+    per env), so from SEARCH_FROM comparisons on the word is found by a binary search (`searchsorted`):
+    the same indices, 30x faster there (105 -> 3.5 ms for 8 envs)."""
     n = mask.shape[0]
     n_words = -(-n // 32)
     bits = jnp.pad(mask, (0, n_words * 32 - n)).reshape(n_words, 32).astype(jnp.uint32)
@@ -110,7 +110,7 @@ def compact(mask: jnp.ndarray, size: int):
     counts = jax.lax.population_count(words).astype(jnp.int32)
     through = jnp.cumsum(counts)  # True entries up to and including each word
     total = through[-1]
-    slot = jnp.arange(size, dtype=jnp.int32)
+    slot = start + jnp.arange(size, dtype=jnp.int32)
     if size * n_words < SEARCH_FROM:
         word = jnp.sum((through[None, :] <= slot[:, None]).astype(jnp.int32), axis=1)
     else:  # the number of words whose running count is <= slot, as above
@@ -129,12 +129,15 @@ def compact(mask: jnp.ndarray, size: int):
     return jnp.where(slot < total, word * 32 + bit, 0), total
 
 
-def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objects, fd_vel, *, n_dd: int, win: int,
-                  pairs: int, contacts: int):
-    """Forces from the first pairs / 2 unordered candidate pairs and their first `contacts` corner hits,
-    and whether either buffer was too small (model §4; `contact_forces` builds the inputs). With
-    buffers large enough for every pair and hit, the forces are the same bits whatever the buffer
-    sizes: the kept entries and their order do not depend on them, and empty slots add exact zeros."""
+def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objects, fd_vel, acc, pair_from,
+                  hit_from, *, n_dd: int, win: int, pairs: int, contacts: int):
+    """One chunk of the narrow phase (model §4; `contact_forces` builds the inputs): the unordered
+    candidate pairs of ranks pair_from .. pair_from + pairs / 2 - 1, each in both directions, and
+    their corner hits of ranks hit_from .. hit_from + contacts - 1, scattered into the forces `acc`.
+    Returns acc, the number of unordered pairs and the number of hits of this chunk's pairs. Chunks
+    run in order add every hit's forces in the same order as one chunk holding them all, so the
+    chunk sizes set only the speed: the kept entries and their order do not depend on them, and
+    empty slots add exact zeros."""
     dtype, pm, cd = fd_vel.dtype, fd_vel.shape[0], sid.shape[0]
     n_ds = candidates.shape[0] - n_dd
     iu, ju = np.triu_indices(cd, k=1)
@@ -142,8 +145,8 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objec
     # and each kept pair is then used in both directions, (M, Rf) right before (Rf, M), as EvoGym
     # resolves a leaf pair of its tree walk (the order decides the last bits of each point's sum)
     half = pairs // 2
-    sel, n_unordered = compact(candidates, half)
-    uvalid = jnp.arange(half) < n_unordered
+    sel, n_unordered = compact(candidates, half, pair_from)
+    uvalid = pair_from + jnp.arange(half) < n_unordered
     is_dd = sel < n_dd
     k_dd = jnp.clip(sel, 0, n_dd - 1)
     k_ds = jnp.clip(sel - n_dd, 0, n_ds - 1)
@@ -155,7 +158,6 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objec
     r_cell = jnp.stack([second, first], 1).reshape(-1)
     weight = jnp.stack([w_half, w_half], 1).reshape(-1)
     pvalid = jnp.stack([uvalid, uvalid], 1).reshape(-1)
-    n_pairs = 2 * n_unordered
 
     # stage 2: each corner P of M tested against cell Rf (shared corners skipped, closed inside test)
     m_pts = all_cells[m_cell]  # (K1, 4)
@@ -170,8 +172,8 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objec
     halves = jnp.stack([(gamma * alpha >= 0) & (gamma * beta >= 0), (gamma * delta >= 0) & (gamma * eps >= 0)], -1)
     hit = jnp.any((pvalid[:, None] & ~shared)[..., None] & halves, axis=-1)  # (K1, 4) inside, as a reduction
 
-    hsel, n_hits = compact(hit.reshape(-1), contacts)
-    hvalid = jnp.arange(contacts) < n_hits
+    hsel, n_hits = compact(hit.reshape(-1), contacts, hit_from)
+    hvalid = hit_from + jnp.arange(contacts) < n_hits
     pair_idx, corner = hsel // 4, hsel % 4
     w = jnp.where(hvalid, weight[pair_idx], 0.0)
     m_p = m_pts[pair_idx]  # (K2, 4)
@@ -258,8 +260,7 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objec
              (fric, wa), (fric / 2, -wa), (fric / 2, -wa)]
     forces = jnp.stack([jnp.where(live, s * v, 0.0) for v, s in parts], 1).reshape(-1, 2)
     ids = jnp.stack([pid, a_id, b_id, pid, a_id, b_id], 1).reshape(-1)
-    contact = jnp.zeros((pm, 2), dtype).at[ids].add(forces, mode="drop")  # terrain ids are >= pm
-    return contact, (n_pairs > pairs) | (n_hits > contacts), n_pairs, n_hits
+    return acc.at[ids].add(forces, mode="drop"), n_unordered, n_hits  # terrain ids are >= pm
 
 
 # margin of the corner-in-box test, far above the rounding of the narrow phase's cross products
@@ -304,113 +305,11 @@ def window_candidates(lo, hi, surf, occ, t_lo, t_hi, win: int):
     return ds_overlap.reshape(-1), sid, jnp.any(surf[:, None] & (span > win - 2))
 
 
-def exhaustive_window(capacity: Capacity) -> int:
-    """Window side of the last contact tier: room for a cell box spanning `window + 2` voxels."""
-    return capacity.window + 2
-
-
-LAST_TIER_ENVS = 8  # envs per pass of the last contact tier (its buffers are ~5 MB per env)
-# unordered candidates per narrow phase of the last tier: a scene with more candidate slots (soft terrain,
-# Traverser's blocks) runs its true candidates in chunks of this many, so its memory stays bounded; the
-# nine first tasks' scenes have fewer (a 5x5 body with a package: 1,581), so they run in one chunk
-LAST_TIER_CHUNK = 2048
-
-
 _narrow_phase_jit = jax.jit(_narrow_phase, static_argnames=("n_dd", "win", "pairs", "contacts"))
 
 
-def _batched_narrow_phase(candidates, ids, corners, cells, sides, objects, vel, *, n_dd: int, win: int, pairs: int,
-                          contacts: int):
-    """`_narrow_phase` over a leading batch axis. The per-env function is jitted with its sizes static,
-    so JAX traces it once per set of sizes, whatever the batch, and reuses that jaxpr at every other
-    call site (each tier, each trace of the custom vmap rule, each program's steps): tracing the narrow
-    phase was most of the time of tracing a step. XLA inlines the call: the same compiled program."""
-    kw = dict(n_dd=n_dd, win=win, pairs=pairs, contacts=contacts)
-    return jax.vmap(lambda *a: _narrow_phase_jit(*a, **kw)[:2])(candidates, ids, corners, cells, sides, objects, vel)
-
-
-def _tiered_narrow_phase(static: dict, fast: tuple, full: tuple, last_win: int):
-    """The narrow phase over a leading batch axis, in up to three tiers, each run only when some env of
-    the batch needs it: every env at the `fast` buffer sizes; if some env overflowed them (or a cell
-    outgrew the terrain window), every env at the `full` sizes; then the envs that still overflowed,
-    `LAST_TIER_ENVS` at a time, with buffers that hold every candidate pair and every corner of them,
-    over a wider terrain window. A buffer can therefore never overflow, and the last tier's memory does
-    not grow with the batch. Where a smaller tier sufficed, a larger one gives the same bits: the kept
-    entries and their order do not depend on the sizes, and empty slots add exact zeros.
-
-    The batch-wide test makes each further pass a real branch: a vmapped `lax.cond` or `while_loop`
-    would run or carry it every substep. A new vmap axis is folded into the batch axis, so nested vmaps
-    (population x envs) share one test."""
-    win = static["win"]
-
-    @custom_batching.custom_vmap
-    def run(dd_mask, ds_mask, sid, window_spill, lo, hi, surf, occ, t_lo, t_hi, cell_corners, all_cells,
-            all_sides, all_objects, fd_vel):
-        def narrow(candidates, ids, window, pairs, contacts, corners, cells, sides, objects, vel):
-            return _batched_narrow_phase(candidates, ids, corners, cells, sides, objects, vel, n_dd=static["n_dd"],
-                                         win=window, pairs=pairs, contacts=contacts)
-
-        candidates = jnp.concatenate([dd_mask, ds_mask], axis=1)
-        per_env = (cell_corners, all_cells, all_sides, all_objects, fd_vel)
-
-        def last_tier(contact, spilled):
-            b = contact.shape[0]
-            slots = min(b, LAST_TIER_ENVS)
-            env_arrays = (dd_mask, lo, hi, surf, occ, t_lo, t_hi) + per_env
-
-            def one_pass(carry):
-                contact, todo, spill = carry
-                idx, count = compact(todo, slots)
-                sub = [a[idx] for a in env_arrays]
-                ds3, sid3, spill3 = jax.vmap(lambda *a: window_candidates(*a, last_win))(*sub[1:7])
-                every = jnp.concatenate([sub[0], ds3], axis=1)
-                n = every.shape[1]  # all unordered candidates, each used in both directions, 4 corners each
-                if n <= LAST_TIER_CHUNK:
-                    c3, _ = narrow(every, sid3, last_win, 2 * n, 8 * n, *sub[7:])
-                else:  # large scenes (soft terrain, many blocks): the candidates in chunks, forces summed
-                    rank = jnp.cumsum(every, axis=1, dtype=jnp.int32) - 1
-                    most = jnp.max(jnp.sum(every, axis=1, dtype=jnp.int32))
-                    q = LAST_TIER_CHUNK
-
-                    def chunk(c):
-                        acc, start = c
-                        part = every & (rank >= start) & (rank < start + q)
-                        f, _ = narrow(part, sid3, last_win, 2 * q, 8 * q, *sub[7:])
-                        return acc + f, start + q
-
-                    c3, _ = jax.lax.while_loop(lambda c: c[1] < most, chunk,
-                                               (jnp.zeros_like(contact[:slots]), jnp.int32(0)))
-                target = jnp.where(jnp.arange(slots) < count, idx, b)  # empty slots write nothing
-                return (contact.at[target].set(c3, mode="drop"), todo.at[target].set(False, mode="drop"),
-                        spill.at[target].set(spill3, mode="drop"))
-
-            contact, _, spill = jax.lax.while_loop(lambda c: jnp.any(c[1]), one_pass,
-                                                   (contact, spilled, jnp.zeros_like(spilled)))
-            return contact, spill
-
-        def second():
-            contact, spilled = narrow(candidates, sid, win, *full, *per_env)
-            spilled = spilled | window_spill
-            return jax.lax.cond(jnp.any(spilled), last_tier, lambda c, s: (c, s), contact, spilled)
-
-        if fast == full:
-            return second()
-        contact, spilled = narrow(candidates, sid, win, *fast, *per_env)
-        spilled = spilled | window_spill
-        return jax.lax.cond(jnp.any(spilled), second, lambda: (contact, spilled))
-
-    @run.def_vmap
-    def _fold(axis_size, in_batched, *arrays):
-        arrays = [a if b else jnp.broadcast_to(a, (axis_size,) + a.shape) for a, b in zip(arrays, in_batched)]
-        out = run(*[a.reshape((-1,) + a.shape[2:]) for a in arrays])
-        out = jax.tree.map(lambda o: o.reshape((axis_size, -1) + o.shape[1:]), out)
-        return out, jax.tree.map(lambda _: True, out)
-
-    return run
-
-
 def _contact_inputs(pos: jnp.ndarray, body: SimBody, terrain: Terrain, layout) -> dict:
-    """What every contact tier (and `contact_demand`) reads: each cell's corners and box, the moving
+    """What the contact chunks (and `contact_demand`) read: each cell's corners and box, the moving
     cells' box-overlap matrix and its unordered pairs, and the layout's terrain tables."""
     dtype = pos.dtype
     pm, cd = pos.shape[0], body.cell_points.shape[0]
@@ -439,39 +338,57 @@ def _contact_inputs(pos: jnp.ndarray, body: SimBody, terrain: Terrain, layout) -
 def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
                    capacity: Capacity):
     """Object-contact forces on the moving points, the moving cells' box-overlap matrix (for the
-    instability check) and a flag raised only when a cell box spans more voxels than even the last
-    tier's window holds (an edge stretched past about 4x its rest length after the clamps)."""
+    instability check) and a flag raised only when a cell box spans more voxel boundaries than the
+    terrain window holds (`window - 2`; a box under 0.2 wide never does, and the clamps hold a cell
+    to about 0.18).
+
+    The narrow phase runs in chunks of `capacity.pairs` directed pairs and `capacity.contacts` hits,
+    in order, until every candidate pair and every hit has been resolved: no buffer can overflow, and
+    the chunk sizes set only the speed. Under vmap the loop runs until the env with the most chunks is
+    done (a vmapped `while_loop`), so a batch whose envs all fit one chunk runs the narrow phase once.
+    The narrow phase is jitted per set of sizes (`_narrow_phase_jit`): JAX traces it once and reuses
+    the jaxpr at every call site; XLA inlines the call."""
     c = _contact_inputs(pos, body, terrain, layout)
     ds_mask, sid, window_spill = window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"],
                                                    capacity.window)
-    static = dict(n_dd=c["dd_mask"].shape[0], win=capacity.window)
-    full = (capacity.pairs, capacity.contacts)
-    fast = (min(capacity.fast_pairs, capacity.pairs), min(capacity.fast_contacts, capacity.contacts))
-    arrays = (c["dd_mask"], ds_mask, sid, window_spill, c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"],
-              c["t_hi"], c["cell_corners"], c["all_cells"], c["all_sides"], c["all_objects"], fd_vel)
-    run = _tiered_narrow_phase(static, fast, full, exhaustive_window(capacity))
-    contact, spilled = run(*[a[None] for a in arrays])
-    return contact[0], c["overlap"], spilled[0]
+    candidates = jnp.concatenate([c["dd_mask"], ds_mask])
+    kw = dict(n_dd=c["dd_mask"].shape[0], win=capacity.window, pairs=capacity.pairs, contacts=capacity.contacts)
+    args = (candidates, sid, c["cell_corners"], c["all_cells"], c["all_sides"], c["all_objects"], fd_vel)
+    half = capacity.pairs // 2
+
+    def chunk(carry):
+        acc, pair_from, hit_from, _ = carry
+        acc, n_unordered, n_hits = _narrow_phase_jit(*args, acc, pair_from, hit_from, **kw)
+        more_hits = hit_from + capacity.contacts < n_hits  # this chunk's pairs have hits left
+        pair_from = jnp.where(more_hits, pair_from, pair_from + half)
+        hit_from = jnp.where(more_hits, hit_from + capacity.contacts, 0)
+        return acc, pair_from, hit_from, pair_from < n_unordered
+
+    zero = jnp.zeros((), jnp.int32)
+    # the flag starts from the state so that vmap batches the carry from the start (see env_substeps)
+    init = (jnp.zeros_like(fd_vel), zero, zero, jnp.isfinite(fd_vel[0, 0]) | True)
+    contact = jax.lax.while_loop(lambda carry: carry[3], chunk, init)[0]
+    return contact, c["overlap"], window_spill
 
 
 def contact_demand(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
                    capacity: Capacity):
     """What one substep's contact needs (diagnostics, benchmarks/contact_hunt.py): the directed cell
-    pairs and corner hits the narrow phase finds with unbounded buffers over the last tier's window, and
-    the widest surface-cell box in voxels (floor(hi / 0.1) - floor(lo / 0.1)), against which the windows
-    of `capacity.window` and `exhaustive_window(capacity)` hold spans up to `window - 2`."""
+    pairs and corner hits the narrow phase finds in one chunk holding every candidate, and the widest
+    surface-cell box in voxels (floor(hi / 0.1) - floor(lo / 0.1)), against which the window of
+    `capacity.window` holds spans up to `window - 2`."""
     c = _contact_inputs(pos, body, terrain, layout)
-    win = exhaustive_window(capacity)
+    win = capacity.window
     ds_mask, sid, _ = window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"], win)
     candidates = jnp.concatenate([c["dd_mask"], ds_mask])
     n = candidates.shape[0]
-    _, _, n_pairs, n_hits = _narrow_phase(candidates, sid, c["cell_corners"], c["all_cells"], c["all_sides"],
-                                          c["all_objects"], fd_vel,
-                                          n_dd=c["dd_mask"].shape[0], win=win, pairs=2 * n,
-                                          contacts=8 * n)
+    zero = jnp.zeros((), jnp.int32)
+    _, n_unordered, n_hits = _narrow_phase(candidates, sid, c["cell_corners"], c["all_cells"], c["all_sides"],
+                                           c["all_objects"], fd_vel, jnp.zeros_like(fd_vel), zero, zero,
+                                           n_dd=c["dd_mask"].shape[0], win=win, pairs=2 * n, contacts=8 * n)
     lo, hi = c["lo"], c["hi"]
     span = jnp.floor(exact_div(hi, 0.1)).astype(jnp.int32) - jnp.floor(exact_div(lo, 0.1)).astype(jnp.int32)
-    return n_pairs, n_hits, jnp.max(jnp.where(c["surf"][:, None], span, 0))
+    return 2 * n_unordered, n_hits, jnp.max(jnp.where(c["surf"][:, None], span, 0))
 
 
 def instability(overlap: jnp.ndarray, body: SimBody) -> jnp.ndarray:

@@ -18,32 +18,32 @@ POINT_DEGREE = 8  # a point is shared by at most 4 cells: 4 sides + 4 diagonals
 
 @dataclasses.dataclass(frozen=True)
 class Capacity:
-    """Static sizes of one compiled program: the largest body box and the contact buffers.
+    """Static sizes of one compiled program: the largest body box, the contact chunks and window.
 
     Contact keeps the cell pairs in which a corner of one cell lies in the other's box
-    (`physics.reach`), then runs in up to three tiers per substep, each only when some env of the
-    batch needs it: buffers of `fast_pairs` directed cell pairs and `fast_contacts` corner hits; then
-    `pairs` and `contacts`; then buffers that hold every candidate (all those cell pairs, both
-    directions, all four corners each) over a terrain window two voxels wider. No buffer can
-    overflow; the sizes only set the speed, never the results (the same bits in every tier).
-    `window` is the side, in voxels, of the terrain lookup window around each moving cell; the last
-    tier's window holds any cell box spanning up to `window` voxels, that is an edge stretched to about
-    four times its rest length after the clamps (never seen: benchmarks/contact_hunt.py records the
-    widest span, 2). Only past that does `info["contact_overflow"]` rise."""
+    (`physics.reach`), then resolves them in chunks of `pairs` directed cell pairs and `contacts`
+    corner hits, in order, until every pair and hit is done (a batch runs as many chunks as its
+    busiest env needs). No buffer can overflow; the chunk sizes set only the speed, never the
+    results (the same bits whatever the sizes). `window` is the side, in voxels, of the terrain lookup
+    window around each moving cell: it holds any cell box spanning up to `window - 2` voxel boundaries,
+    which every box under 0.1 * (window - 2) wide does; the clamps hold a cell to about 0.18
+    (benchmarks/contact_hunt.py records the widest span: 2 in 1.7 million substeps). Only past that
+    does `info["contact_overflow"]` rise."""
 
     height: int = 5
     width: int = 5
-    pairs: int = 64
-    contacts: int = 64
+    pairs: int = 32
+    contacts: int = 16
     window: int = 4
-    fast_pairs: int = 32
-    fast_contacts: int = 16
 
     def __post_init__(self):
-        for f in ("height", "width", "pairs", "contacts", "window", "fast_pairs", "fast_contacts"):
+        for f in ("height", "width", "pairs", "contacts", "window"):
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or v <= 0:
                 raise ValueError(f"Capacity.{f} must be a positive integer, got {v!r}")
+        if self.pairs % 2:
+            raise ValueError(f"Capacity.pairs must be even (each unordered pair runs in both directions), "
+                             f"got {self.pairs}")
         if self.window < 4:
             raise ValueError("Capacity.window must be at least 4 voxels (a clamped cell spans up to 0.18)")
 
