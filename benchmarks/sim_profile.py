@@ -3,8 +3,9 @@
     python benchmarks/sim_profile.py --task Walker-v0 --batch 100
 
 Each variant replaces one piece of `misco_jax.sim.physics` by a no-op, recompiles and times the
-same batched rollout as sim_throughput.py. The variants are not physics; they only show what each
-piece costs. Results are merged into benchmarks/results/sim_profile.json.
+same batched rollout as sim_throughput.py, on one device. The variants are not physics; they only
+show what each piece costs: "no narrow phase" keeps the contact candidates (boxes, reach filter,
+terrain window) and drops the chunk loop, so the two contact variants split contact into its stages. Results are merged into benchmarks/results/sim_profile.json.
 """
 from __future__ import annotations
 
@@ -31,11 +32,24 @@ def _no_contact(pos, fd_vel, body, terrain, layout, capacity):
     return jnp.zeros_like(pos), jnp.zeros((cd, cd), bool), jnp.array(False)
 
 
+def _no_narrow_phase(pos, fd_vel, body, terrain, layout, capacity):
+    """The candidates (boxes, reach filter, terrain window) without the narrow phase: kept alive by a
+    zero-weighted sum so that XLA cannot drop them."""
+    c = physics._contact_inputs(pos, body, terrain, layout)
+    ds, _, spill = physics.window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"],
+                                            capacity.window)
+    alive = jnp.sum(ds) + jnp.sum(c["dd_mask"]) + jnp.sum(c["cell_corners"])
+    return jnp.zeros_like(pos) + 0 * alive, c["overlap"], spill
+
+
+_SAME = {"_global_clamp": lambda p, b: p, "_rigid_clamp": lambda p, b: p}
 VARIANTS = {
     "full": {},
+    "no narrow phase": {"contact_forces": _no_narrow_phase},
     "no object contact": {"contact_forces": _no_contact},
-    "no length clamps": {"_global_clamp": lambda p, b: p, "_rigid_clamp": lambda p, b: p},
-    "no rigid clamp": {"_rigid_clamp": lambda p, b: p},
+    "no length clamps": dict(_SAME),
+    "no rigid clamp": {"_rigid_clamp": _SAME["_rigid_clamp"]},
+    "no contact, no clamps": {"contact_forces": _no_contact, **_SAME},
 }
 
 
@@ -67,11 +81,13 @@ def main(argv=None):
         finally:
             for k, v in saved.items():
                 setattr(physics, k, v)
-        print(f"{name:20s} {rows[name]:8.0f} env steps/s", file=sys.stderr, flush=True)
+        print(f"{name:22s} {rows[name]:8.0f} env steps/s  {1e6 / rows[name] / physics.SUBSTEPS:6.2f} us per env "
+              f"substep", file=sys.stderr, flush=True)
     full = rows["full"]
-    share = {f"share_{k.replace(' ', '_')}": 1 - full / v for k, v in rows.items() if k != "full"}
+    share = {f"share_{k.replace(' ', '_').replace(',', '')}": 1 - full / v for k, v in rows.items() if k != "full"}
+    us = {k: 1e6 / v / physics.SUBSTEPS for k, v in rows.items()}
     row = {"task": a.task, "batch": a.batch, "bodies": f"sampled {a.sampled}" if a.sampled else "default",
-           "machine": machine_name(), "env_steps_per_s": rows, **share}
+           "machine": machine_name(), "devices": 1, "env_steps_per_s": rows, "us_per_env_substep": us, **share}
     write_result("sim_profile", row, key=("machine", "task", "batch", "bodies"))
     if a.json:
         print(json.dumps(row))
