@@ -1,8 +1,6 @@
 """EvoGym 2.0.0's mass-spring step (contact, RK4, clamps, instability) as pure, vmappable JAX functions."""
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
