@@ -5,7 +5,8 @@
 Each variant replaces one piece of `misco_jax.sim.physics` by a no-op, recompiles and times the
 same batched rollout as sim_throughput.py, on one device. The variants are not physics; they only
 show what each piece costs: "no narrow phase" keeps the contact candidates (boxes, reach filter,
-terrain window) and drops the chunk loop, so the two contact variants split contact into its stages. Results are merged into benchmarks/results/sim_profile.json.
+terrain window) and drops the chunk loop, so the two contact variants split contact into its stages.
+Results are merged into benchmarks/results/sim_profile.json.
 """
 from __future__ import annotations
 
@@ -70,7 +71,7 @@ def main(argv=None):
         from misco_jax.bodies import sample_robot
         rng = np.random.default_rng(0)
         bodies = [sample_robot(rng).tolist() for _ in range(a.sampled)]
-    rows = {}
+    rows, us = {}, {}
     for name, patch in VARIANTS.items():
         saved = {k: getattr(physics, k) for k in patch}
         for k, v in patch.items():
@@ -81,11 +82,11 @@ def main(argv=None):
         finally:
             for k, v in saved.items():
                 setattr(physics, k, v)
-        print(f"{name:22s} {rows[name]:8.0f} env steps/s  {1e6 / rows[name] / physics.SUBSTEPS:6.2f} us per env "
-              f"substep", file=sys.stderr, flush=True)
+        us[name] = 1e6 / rows[name] / physics.SUBSTEPS
+        print(f"{name:22s} {rows[name]:8.0f} env steps/s  {us[name]:6.2f} us per env substep", file=sys.stderr,
+              flush=True)
     full = rows["full"]
     share = {f"share_{k.replace(' ', '_').replace(',', '')}": 1 - full / v for k, v in rows.items() if k != "full"}
-    us = {k: 1e6 / v / physics.SUBSTEPS for k, v in rows.items()}
     row = {"task": a.task, "batch": a.batch, "bodies": f"sampled {a.sampled}" if a.sampled else "default",
            "machine": machine_name(), "devices": 1, "env_steps_per_s": rows, "us_per_env_substep": us, **share}
     write_result("sim_profile", row, key=("machine", "task", "batch", "bodies"))
