@@ -2,15 +2,16 @@
 
     python benchmarks/sim_throughput.py --task Walker-v0 --batch 100 --precision float64 --json
 
-    python benchmarks/sim_throughput.py --task all --devices 1        # the nine tasks, one device
+    python benchmarks/sim_throughput.py --task all --devices 1        # every task, one device
     python benchmarks/sim_throughput.py --sweep --devices 1 --task Walker-v0   # B = 1 ... 4096, both precisions
 
 One env step is 30 substeps. Every env in the batch runs the same body (or --bodies), with uniform
 random actions in [0.6, 1.6] drawn from a fixed seed inside the compiled loop. Compile time is
 measured separately and not counted in the rate. After a warm-up call, each row is timed for at least
---seconds of wall time (default 10) and at least --steps env steps per env, split over --repeats
-measurements that alternate with EvoGym's (one env, the same body, in this process); the medians are
-reported. With --json the last line on stdout is one JSON object. Results are also merged into
+--seconds of wall time (default 10), split over --repeats measurements of at least one compiled call
+each (and at least --steps env steps per env where given; without it the wall time alone decides, so
+a batch of 4,096 takes about as long as a batch of 1). They alternate with EvoGym's (one env, the same
+body, in this process); the medians are reported. With --json the last line on stdout is one JSON object. Results are also merged into
 benchmarks/results/sim_throughput.json (keyed by machine, task, batch, precision, devices and processes).
 
 --devices N (default: one per core) splits the batch over N XLA host devices of this one process
@@ -83,7 +84,7 @@ def default_per_call(batch: int) -> int:
     return max(1, min(50, 20_000 // batch))
 
 
-def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, seed: int, devices: int = 1,
+def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int | None, seed: int, devices: int = 1,
                   per_call: int | None = None):
     """Compile the batched rollout, split over `devices` host devices; returns (compile seconds, a
     function timing one measurement: (seconds, env steps)). `per_call` env steps per compiled call
@@ -99,7 +100,7 @@ def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int, see
         keys, states, params = shard_batch(keys, 0, local), shard_batch(states, 0, local), shard_batch(
             params, env.batch_axes(), local)
     per_call = per_call or default_per_call(batch)
-    calls = max(1, -(-steps // per_call))
+    calls = 1 if steps is None else max(1, -(-steps // per_call))
     runner = make_runner(env, per_call, devices)
     t0 = time.perf_counter()
     compiled = runner.lower(keys, states, params).compile()
@@ -134,7 +135,7 @@ def _process_main(conn, task, batch, precision, bodies, steps, seed, per_call):
         conn.send(measure(msg))
 
 
-def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int, seed: int, processes: int,
+def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int | None, seed: int, processes: int,
                       per_call: int | None = None):
     """The batch split over `processes` spawned processes; returns (compile s, measure -> (seconds, steps)).
 
@@ -201,11 +202,13 @@ def prepare_evogym(task: str, body, steps: int, seed: int):
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--task", default="Walker-v0", help="task name, or 'all' for the nine tasks")
+    ap.add_argument("--task", default="Walker-v0", help="task name, or 'all' for every task (misco_jax.TASKS)")
     ap.add_argument("--batch", type=int, nargs="+", default=[100])
     ap.add_argument("--precision", default="float64", choices=["float64", "float32"])
     ap.add_argument("--bodies", default=None, help="JSON list of bodies, or a .json file holding one")
-    ap.add_argument("--steps", type=int, default=200, help="env steps timed per env (at least)")
+    ap.add_argument("--steps", type=int, default=None,
+                    help="env steps timed per env and repeat, at least (default: one compiled call; --seconds "
+                         "decides)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--steps-per-call", type=int, default=None,
                     help="env steps per compiled call (default 50, fewer above batch 400); the slow large scenes "
@@ -229,7 +232,7 @@ def main(argv=None) -> dict:
     a = ap.parse_args(argv)
     if a.steps_per_call is not None and a.steps_per_call <= 0:
         ap.error("--steps-per-call must be positive")
-    if a.steps <= 0 or a.repeats <= 0 or a.processes <= 0 or a.seconds < 0 or any(b <= 0 for b in a.batch):
+    if (a.steps is not None and a.steps <= 0) or a.repeats <= 0 or a.processes <= 0 or a.seconds < 0 or any(b <= 0 for b in a.batch):
         ap.error("--steps, --repeats, --processes and --batch must be positive, --seconds not negative")
     if any(b < a.processes for b in a.batch):
         ap.error("every --batch must hold at least one env per process")
