@@ -69,6 +69,10 @@ def configure_command_line() -> None:
     """What the command lines (`python -m experiments.run`, `.sweep`, `.train`) set first thing: the
     persistent compilation cache (MISCO_JAX_CACHE, default ~/.cache/misco_jax/jax), one XLA host device
     per CPU core this process may use (PPO populations are split over them, so one process uses every
-    core; XLA_FLAGS set by the user wins), float64 for their own host code, and YNNPACK fusions off."""
+    core; XLA_FLAGS set by the user wins), float64 for their own host code, and YNNPACK fusions off.
+
+    Every program is stored in the cache, the small ones too: a MISCO run's process builds a few hundred
+    programs of a few tens of ms each (host-side array construction, padding, model pieces), about 7 s
+    of a warm `--preset tiny` run (36 -> 29 s on the 2-core EPYC), for about 10 KB each on disk."""
     cache = os.environ.get("MISCO_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "misco_jax", "jax"))
-    configure(compilation_cache=cache, min_compile_secs=1.0, host_devices=available_cores(), x64=True)
+    configure(compilation_cache=cache, min_compile_secs=0.0, host_devices=available_cores(), x64=True)
