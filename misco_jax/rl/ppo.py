@@ -348,7 +348,14 @@ def _padded(args, axes, mesh):
     def pad(axis, subtree):
         def one(x):
             extra = -x.shape[0] % size
-            return x if axis is None or not extra else jnp.concatenate([x, jnp.repeat(x[:1], extra, axis=0)])
+            if axis is None or not extra:
+                return x
+            if isinstance(x, jax.core.Tracer) or jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+                return jnp.concatenate([x, jnp.repeat(x[:1], extra, axis=0)])
+            # concrete host data (the usual case, before shard_batch): numpy, so that padding a
+            # population runs no program of its own per leaf shape (79 of them in a MISCO process)
+            x = np.asarray(x)
+            return np.concatenate([x, np.repeat(x[:1], extra, axis=0)])
         return jax.tree.map(one, subtree)
 
     return jax.tree.map(pad, axes, args, is_leaf=lambda x: x is None)
