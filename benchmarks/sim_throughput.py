@@ -11,8 +11,9 @@ measured separately and not counted in the rate. After a warm-up call, each row 
 --seconds of wall time (default 10), split over --repeats measurements of at least one compiled call
 each (and at least --steps env steps per env where given; without it the wall time alone decides, so
 a batch of 4,096 takes about as long as a batch of 1). They alternate with EvoGym's (one env, the same
-body, in this process); the medians are reported. With --json the last line on stdout is one JSON object. Results are also merged into
-benchmarks/results/sim_throughput.json (keyed by machine, task, batch, precision, devices and processes).
+body, in this process); the medians are reported. With --json the last line on stdout is one JSON
+object. Results are also merged into benchmarks/results/sim_throughput.json (keyed by machine, task,
+batch, precision, devices and processes).
 
 --devices N (default: one per core) splits the batch over N XLA host devices of this one process
 (`misco_jax.sharding.split_over_devices`): one compiled program, a slice of the batch per device, run
@@ -84,8 +85,8 @@ def default_per_call(batch: int) -> int:
     return max(1, min(50, 20_000 // batch))
 
 
-def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int | None, seed: int, devices: int = 1,
-                  per_call: int | None = None):
+def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int | None, seed: int,
+                  devices: int = 1, per_call: int | None = None):
     """Compile the batched rollout, split over `devices` host devices; returns (compile seconds, a
     function timing one measurement: (seconds, env steps)). `per_call` env steps per compiled call
     (default: `default_per_call`)."""
@@ -135,8 +136,8 @@ def _process_main(conn, task, batch, precision, bodies, steps, seed, per_call):
         conn.send(measure(msg))
 
 
-def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int | None, seed: int, processes: int,
-                      per_call: int | None = None):
+def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int | None, seed: int,
+                      processes: int, per_call: int | None = None):
     """The batch split over `processes` spawned processes; returns (compile s, measure -> (seconds, steps)).
 
     Each process gets its own seed offset, so the processes do not replay identical random actions."""
@@ -232,7 +233,8 @@ def main(argv=None) -> dict:
     a = ap.parse_args(argv)
     if a.steps_per_call is not None and a.steps_per_call <= 0:
         ap.error("--steps-per-call must be positive")
-    if (a.steps is not None and a.steps <= 0) or a.repeats <= 0 or a.processes <= 0 or a.seconds < 0 or any(b <= 0 for b in a.batch):
+    bad_steps = a.steps is not None and a.steps <= 0
+    if bad_steps or a.repeats <= 0 or a.processes <= 0 or a.seconds < 0 or any(b <= 0 for b in a.batch):
         ap.error("--steps, --repeats, --processes and --batch must be positive, --seconds not negative")
     if any(b < a.processes for b in a.batch):
         ap.error("every --batch must hold at least one env per process")

@@ -38,12 +38,15 @@ def _add_xla_flag(name: str, flag: str) -> None:
         os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
 
 
-def configure(*, compilation_cache: str | None = None, min_compile_secs: float = 1.0,
+def configure(*, compilation_cache: str | None = None, min_compile_secs: float = 0.0,
               host_devices: int | None = None, ynn_fusions: bool = False, x64: bool | None = None) -> None:
     """Set this process's JAX options; call it before JAX computes anything (XLA reads its flags once).
 
-    compilation_cache: a folder for JAX's persistent compilation cache (programs that took at least
-    `min_compile_secs` to compile are stored). host_devices: split the CPU into that many XLA host
+    compilation_cache: a folder for JAX's persistent compilation cache, which stores the programs that
+    took at least `min_compile_secs` to compile. The default 0 stores every one, the small ones too: a
+    MISCO run's process builds a few hundred programs of a few tens of ms each (host-side array
+    construction, padding, model pieces), about 7 s of a warm `--preset tiny` run (36 -> 29 s on the
+    2-core EPYC), at about 10 KB each on disk. host_devices: split the CPU into that many XLA host
     devices (how one process uses several cores). ynn_fusions: keep XLA-CPU's YNNPACK fusions (off by
     default; the flag is only set on jaxlib >= 0.10, since older XLA builds abort on unknown flags).
     x64: set `jax_enable_x64` for the whole process (None leaves it). The library does not need it; the
@@ -69,10 +72,6 @@ def configure_command_line() -> None:
     """What the command lines (`python -m experiments.run`, `.sweep`, `.train`) set first thing: the
     persistent compilation cache (MISCO_JAX_CACHE, default ~/.cache/misco_jax/jax), one XLA host device
     per CPU core this process may use (PPO populations are split over them, so one process uses every
-    core; XLA_FLAGS set by the user wins), float64 for their own host code, and YNNPACK fusions off.
-
-    Every program is stored in the cache, the small ones too: a MISCO run's process builds a few hundred
-    programs of a few tens of ms each (host-side array construction, padding, model pieces), about 7 s
-    of a warm `--preset tiny` run (36 -> 29 s on the 2-core EPYC), for about 10 KB each on disk."""
+    core; XLA_FLAGS set by the user wins), float64 for their own host code, and YNNPACK fusions off."""
     cache = os.environ.get("MISCO_JAX_CACHE", os.path.join(os.path.expanduser("~"), ".cache", "misco_jax", "jax"))
-    configure(compilation_cache=cache, min_compile_secs=0.0, host_devices=available_cores(), x64=True)
+    configure(compilation_cache=cache, host_devices=available_cores(), x64=True)

@@ -11,7 +11,7 @@ _CACHE = os.environ.get("MISCO_JAX_TEST_CACHE", os.path.join(os.path.dirname(os.
 # configure their processes: many tests drive internals (the algorithms' compiled programs, the physics)
 # with numpy float64 inputs. The library under JAX's defaults (x64 off) is tested in fresh processes
 # (test_import_purity.py) and by the tests that take the `x64_off` fixture.
-misco_jax.configure(compilation_cache=_CACHE, min_compile_secs=0.0, x64=True)
+misco_jax.configure(compilation_cache=_CACHE, x64=True)
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
 # the tasks recorded in tests/data/parity (EvoGym's first nine); the others are in tests/data/parity_suite

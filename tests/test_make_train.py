@@ -70,7 +70,7 @@ from misco_jax.rl.ppo import make_train, train
 from misco_jax.sharding import body_mesh
 
 if os.environ.get("MISCO_JAX_CACHE"):  # the suite's persistent cache
-    misco_jax.configure(compilation_cache=os.environ["MISCO_JAX_CACHE"], min_compile_secs=0.0)
+    misco_jax.configure(compilation_cache=os.environ["MISCO_JAX_CACHE"])
 assert len(jax.devices()) == 2 and not jax.config.jax_enable_x64
 spread = float(sys.argv[1])
 bodies = [[[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]],
