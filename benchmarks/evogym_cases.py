@@ -23,6 +23,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
 
@@ -116,7 +117,7 @@ def record(task: str, body: np.ndarray, actions: np.ndarray | None, seed: int, m
     os.replace(tmp, out)
 
 
-def _sample_body(task: str, seed: int) -> np.ndarray:
+def _sample_body(seed: int) -> np.ndarray:
     from evogym import sample_robot
     np.random.seed(seed)
     body, _ = sample_robot((5, 5))
@@ -130,7 +131,7 @@ def _child(argv: list[str]) -> None:
         ref = np.load(src)
         record(str(ref["task"]), np.asarray(ref["body"]), np.asarray(ref["actions"]), seed, str(ref["mode"]), out)
     else:
-        record(task, _sample_body(task, seed), None, seed, mode, out)
+        record(task, _sample_body(seed), None, seed, mode, out)
 
 
 def main(argv=None) -> None:
@@ -146,14 +147,18 @@ def main(argv=None) -> None:
         return _child(a.child)
     if a.check:
         ref = np.load(a.check)
-        out = os.path.join("/tmp", "evogym_cases_check.npz")
-        _run([str(ref["task"]), str(int(ref["seed"])), str(ref["mode"]), out, a.check])
-        got = np.load(out)
+        with tempfile.TemporaryDirectory() as tmp:
+            out = os.path.join(tmp, "case.npz")
+            _run([str(ref["task"]), str(int(ref["seed"])), str(ref["mode"]), out, a.check])
+            got = dict(np.load(out))
+        common = [k for k in ref.files if k in got]
         worst = {k: float(np.max(np.abs(got[k].astype(np.float64) - ref[k].astype(np.float64))))
-                 for k in ref.files if k in got.files and ref[k].dtype.kind == "f" and got[k].shape == ref[k].shape}
-        shapes = {k: (got[k].shape, ref[k].shape) for k in ref.files if k in got.files and got[k].shape != ref[k].shape}
-        print(json.dumps({"max_abs_diff": worst, "shape_mismatch": {k: str(v) for k, v in shapes.items()},
-                          "missing": [k for k in ref.files if k not in got.files]}, indent=1))
+                 for k in common if ref[k].dtype.kind == "f" and got[k].shape == ref[k].shape}
+        equal = {k: bool(np.array_equal(got[k], ref[k])) for k in common if ref[k].dtype.kind != "f"}
+        shapes = {k: (got[k].shape, ref[k].shape) for k in common if got[k].shape != ref[k].shape}
+        print(json.dumps({"max_abs_diff": worst, "equal": equal,
+                          "shape_mismatch": {k: str(v) for k, v in shapes.items()},
+                          "missing": [k for k in ref.files if k not in got]}, indent=1))
         return
     if not a.out:
         ap.error("give OUT_DIR (or --check CASE.npz)")
