@@ -9,10 +9,11 @@ Writes OUT_DIR/TASK__rSEED_K__MODE.npz in the format of `../shared/reference/evo
 velocities and observations over the first 50 steps, every step's reward and termination flag, every
 non-robot object whose points moved (`object_names`, `object_pos__NAME`, `package_pos`), Catcher-v0's
 drawn `package_offset` and BidirectionalWalker-v0's drawn `goals`. Bodies come from EvoGym's own
-`sample_robot`, seeded per case from --seed (a seed the shared cases did not use gives bodies you do
-not have); actions are `sine` (1.1 + 0.5 sin(2 pi t / P + phase), P drawn in [10, 40] steps) or `hold`
-(uniform in [0.6, 1.6], each held for 5 steps), clipped to [0.6, 1.6]. Each case runs in a fresh
-interpreter, as the shared ones did (EvoGym's tasks draw from Python's global `random` at reset).
+`sample_robot` under seed `1000 * --seed + k` (Python's and numpy's) for the k-th body (the same k-th body in every task;
+a seed the shared cases did not use gives bodies you do not have); actions are `sine` (1.1 + 0.5 sin(2
+pi t / P + phase), P drawn in [10, 40] steps) or `hold` (uniform in [0.6, 1.6], each held for 5 steps),
+clipped to [0.6, 1.6]. Each case runs in a fresh interpreter, as the shared ones did (EvoGym's tasks
+draw from Python's global `random` at reset).
 `--check CASE.npz` instead re-records a case from its own body and actions and reports the largest
 difference (0 for a faithful recorder).
 """
@@ -28,15 +29,6 @@ import tempfile
 import numpy as np
 
 SHORT = 50  # velocities and observations are kept for the first 50 steps, as in the shared cases
-
-FIRST_NINE = ("Walker-v0", "Climber-v0", "DownStepper-v0", "Carrier-v0", "Pusher-v0", "Catcher-v0",
-              "PlatformJumper-v0", "Flipper-v0", "Jumper-v0")
-
-
-def _all_tasks() -> list[str]:
-    from misco_jax.envs.tasks import TASKS
-    return sorted(TASKS)
-
 
 def _actions(mode: str, n_act: int, steps: int, rng: np.random.Generator) -> np.ndarray:
     if mode == "sine":
@@ -118,7 +110,10 @@ def record(task: str, body: np.ndarray, actions: np.ndarray | None, seed: int, m
 
 
 def _sample_body(seed: int) -> np.ndarray:
+    import random
+
     from evogym import sample_robot
+    random.seed(seed)  # sample_robot draws from both Python's and numpy's global generators
     np.random.seed(seed)
     body, _ = sample_robot((5, 5))
     return body
@@ -139,7 +134,7 @@ def main(argv=None) -> None:
     ap.add_argument("out", nargs="?")
     ap.add_argument("--seed", type=int, default=7, help="base seed of the bodies and actions")
     ap.add_argument("--per-task", type=int, default=2, help="bodies per task (each run in both modes)")
-    ap.add_argument("--tasks", default="all", help="comma-separated task ids, 'all' or 'first-nine'")
+    ap.add_argument("--tasks", default="all", help="comma-separated task ids, or 'all' (misco_jax.TASKS)")
     ap.add_argument("--check", help="re-record this shared case from its body and actions and compare")
     ap.add_argument("--child", nargs="+", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -162,7 +157,11 @@ def main(argv=None) -> None:
         return
     if not a.out:
         ap.error("give OUT_DIR (or --check CASE.npz)")
-    tasks = _all_tasks() if a.tasks == "all" else list(FIRST_NINE) if a.tasks == "first-nine" else a.tasks.split(",")
+    if a.tasks == "all":
+        import misco_jax
+        tasks = sorted(misco_jax.TASKS)
+    else:
+        tasks = a.tasks.split(",")
     os.makedirs(a.out, exist_ok=True)
     for task in tasks:
         for k in range(a.per_task):
