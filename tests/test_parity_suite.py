@@ -82,18 +82,24 @@ def test_every_object_of_a_large_scene_is_returned():
         assert got["objects"][str(n)].shape[1:] == ref[f"object_pos__{n}"].shape[1:]
 
 
-def test_contact_forces_are_added_in_evogyms_order_bit_for_bit():
-    # EvoGym's own float64 positions (tests/data/make_evogym_bits.py). block_5's bottom points each get
-    # several contact forces per substep; EvoGym adds each hit as six updates (P, a, b for the normal
-    # and damping, then for the friction) and both directions of a cell pair one after the other. In
-    # the order [every P | every a | every b] block_5 differed in the last bit from the first step.
+def test_bit_for_bit_with_evogyms_float64():
+    # EvoGym's own float64 positions of every robot and moving object (tests/data/make_evogym_bits.py).
+    # Bit-identity needs contact in EvoGym's tree-walk order (the pairs sorted by `walk_keys`, a robot's
+    # self-pairs met twice, each hit as six updates), its double-normalised contact directions, gravity
+    # added before the contact forces, and no XLA regrouping of either. Before those, the first bit
+    # differed within 2-40 steps on most cases (DEVELOPERS.md, "Parity").
     bits = np.load(os.path.join(DATA, "evogym_bits.npz"))
-    ref = np.load(os.path.join(DATA, "parity_suite", str(bits["case"]) + ".npz"))
-    steps = bits["block_5"].shape[0] - 1
-    got = misco_jax.replay(str(ref["task"]), ref["body"], ref["actions"][:steps])
-    np.testing.assert_array_equal(got["objects"]["block_5"], bits["block_5"])
-    # the robot too, until its first self-contact among several hits (the tree walk's order, README)
-    np.testing.assert_array_equal(got["robot_pos"][:8], bits["robot"][:8])
+    cases = sorted({k.split("/")[0] for k in bits.files})
+    assert len(cases) == 5
+    for case in cases:
+        sub = "parity" if os.path.exists(os.path.join(DATA, "parity", case + ".npz")) else "parity_suite"
+        ref = np.load(os.path.join(DATA, sub, case + ".npz"))
+        names = [k.split("/")[1] for k in bits.files if k.startswith(case + "/")]
+        steps = bits[f"{case}/robot"].shape[0] - 1
+        got = misco_jax.replay(str(ref["task"]), ref["body"], ref["actions"][:steps])
+        for n in names:
+            mine = got["robot_pos"] if n == "robot" else got["objects"][n]
+            np.testing.assert_array_equal(mine, bits[f"{case}/{n}"], err_msg=f"{case} {n}")
 
 
 def test_fixed_corners_of_a_soft_bridge_stay_put_and_the_rest_sags():

@@ -160,14 +160,7 @@ def test_reach_filter_drops_only_pairs_without_contacts():
                                                    cap.window)
             iu, ju = np.triu_indices(c["overlap"].shape[0], k=1)
             unfiltered = c["overlap"].reshape(-1)[jnp.asarray(iu * c["overlap"].shape[0] + ju)]
-            out = []
-            for dd in (c["dd_mask"], unfiltered):
-                cand = jnp.concatenate([dd, ds])
-                n = cand.shape[0]
-                zero = jnp.zeros((), jnp.int32)
-                out.append(physics._narrow_phase(cand, sid, c["cell_corners"], c["all_cells"], c["all_sides"],
-                                                 c["all_objects"], fd, jnp.zeros_like(fd), zero, zero,
-                                                 n_dd=dd.shape[0], win=cap.window, pairs=2 * n, contacts=8 * n)[0])
+            out = [physics._ordered_contact(c, dd, ds, sid, fd, cap) for dd in (c["dd_mask"], unfiltered)]
             return out[0], out[1], jnp.sum(unfiltered) - jnp.sum(c["dd_mask"])
 
         f = jax.jit(jax.vmap(jax.vmap(both, in_axes=(0, 0, None))))

@@ -73,6 +73,15 @@ _SIDE_START = np.array([0, 1, 2, 3], dtype=np.int32)
 _SIDE_END = np.array([1, 2, 3, 0], dtype=np.int32)
 
 
+def _normalized(v: jnp.ndarray) -> jnp.ndarray:
+    """Eigen's normalized() of (K, 2) vectors: each component divided by the norm (a zero vector
+    stays), the quotient kept as a value of its own: XLA rewrites (a / b) / c as a / (b * c), which
+    put the double normalisation (below) one ulp off EvoGym here and there."""
+    norm = jnp.sqrt(dot2(v, v))
+    q = exact_div(v, jnp.where(norm > 0, norm, 1.0)[:, None])
+    return q + 0.0 * q
+
+
 def _pick(values: jnp.ndarray, index: jnp.ndarray) -> jnp.ndarray:
     """values[k, index[k, ...]] along a small axis 1, as a chain of selects (vectorises and fuses,
     unlike a gather or a one-hot reduction, which each start a kernel of their own)."""
@@ -127,35 +136,27 @@ def compact(mask: jnp.ndarray, size: int, start=0):
     return jnp.where(slot < total, word * 32 + bit, 0), total
 
 
-def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objects, fd_vel, acc, pair_from,
-                  hit_from, *, n_dd: int, win: int, pairs: int, contacts: int):
-    """One chunk of the narrow phase (model §4; `contact_forces` builds the inputs): the unordered
-    candidate pairs of ranks pair_from .. pair_from + pairs / 2 - 1, each in both directions, and
-    their corner hits of ranks hit_from .. hit_from + contacts - 1, scattered into the forces `acc`.
-    Returns acc, the number of unordered pairs and the number of hits of this chunk's pairs. Chunks
-    run in order add every hit's forces in the same order as one chunk holding them all, so the
-    chunk sizes set only the speed: the kept entries and their order do not depend on them, and
-    empty slots add exact zeros."""
-    dtype, pm, cd = fd_vel.dtype, fd_vel.shape[0], sid.shape[0]
-    n_ds = candidates.shape[0] - n_dd
-    iu, ju = np.triu_indices(cd, k=1)
-    # overlap is symmetric, so unordered pairs are compacted ([dynamic-dynamic | dynamic-terrain])
-    # and each kept pair is then used in both directions, (M, Rf) right before (Rf, M), as EvoGym
-    # resolves a leaf pair of its tree walk (the order decides the last bits of each point's sum)
-    half = pairs // 2
-    sel, n_unordered = compact(candidates, half, pair_from)
-    uvalid = pair_from + jnp.arange(half) < n_unordered
-    is_dd = sel < n_dd
-    k_dd = jnp.clip(sel, 0, n_dd - 1)
-    k_ds = jnp.clip(sel - n_dd, 0, n_ds - 1)
-    first = jnp.where(is_dd, jnp.asarray(iu, dtype=jnp.int32)[k_dd], k_ds // (win * win))
-    second = jnp.where(is_dd, jnp.asarray(ju, dtype=jnp.int32)[k_dd], sid.reshape(-1)[k_ds] + cd)
-    same_object = all_objects[first] == all_objects[second]  # self-contact counts twice (model §4.2)
-    w_half = jnp.where(uvalid, jnp.where(same_object, 2.0, 1.0), 0.0).astype(dtype)
-    m_cell = jnp.stack([first, second], 1).reshape(-1)
-    r_cell = jnp.stack([second, first], 1).reshape(-1)
-    weight = jnp.stack([w_half, w_half], 1).reshape(-1)
-    pvalid = jnp.stack([uvalid, uvalid], 1).reshape(-1)
+def _narrow_phase(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, acc, hit_from, *, contacts: int):
+    """One chunk of the narrow phase (model §4; `contact_forces` builds the inputs): the leaf visits
+    (a, b) of EvoGym's tree walk, in the walk's order, each resolved in both directions, (a in b)
+    right before (b in a) as `resolve_object_collisions` does, and their corner hits of ranks
+    hit_from .. hit_from + contacts - 1, scattered into the forces `acc`. Returns acc and the number
+    of hits of these visits. Chunks run in order add every hit's forces in the same order as one
+    chunk holding them all; empty slots add exact zeros."""
+    ids, forces, n_hits = hit_updates(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, hit_from,
+                                      contacts=contacts)
+    # XLA-CPU's scatter applies its updates in order (a GPU's atomic scatter-add makes no promise of
+    # order); terrain ids are >= pm and dropped
+    return acc.at[ids].add(forces, mode="drop"), n_hits
+
+
+def hit_updates(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, hit_from, *, contacts: int):
+    """The force updates of `_narrow_phase`'s hits, in the order EvoGym adds them: point ids
+    (6 * contacts,) and forces (6 * contacts, 2), and the number of hits."""
+    dtype, pm = fd_vel.dtype, fd_vel.shape[0]
+    m_cell = jnp.stack([a, b], 1).reshape(-1)
+    r_cell = jnp.stack([b, a], 1).reshape(-1)
+    pvalid = jnp.stack([valid, valid], 1).reshape(-1)
 
     # stage 2: each corner P of M tested against cell Rf (shared corners skipped, closed inside test)
     m_pts = all_cells[m_cell]  # (K1, 4)
@@ -173,7 +174,7 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objec
     hsel, n_hits = compact(hit.reshape(-1), contacts, hit_from)
     hvalid = hit_from + jnp.arange(contacts) < n_hits
     pair_idx, corner = hsel // 4, hsel % 4
-    w = jnp.where(hvalid, weight[pair_idx], 0.0)
+    w = hvalid.astype(dtype)
     m_p = m_pts[pair_idx]  # (K2, 4)
     r_p = r_pts[pair_idx]  # (K2, 4)
     pid = _pick(m_p, corner)
@@ -225,11 +226,12 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objec
     b_id = _pick(r_p, (best + 1) % 4)
 
     # penalty, damping and friction (model §4.4), in the C++ order of operations
-    nvec = _perp(eb - ea)
-    nlen = jnp.sqrt(dot2(nvec, nvec))[:, None]
-    n = exact_div(nvec, jnp.where(nlen > 0, nlen, 1.0))  # Eigen's normalized() divides
+    n = _normalized(_perp(eb - ea))  # Edge::get_normal
     normal = mul(n * opaque(CONTACT_K, n), (CONTACT_OFFSET + depth)[:, None])
     n_mag = jnp.sqrt(dot2(normal, normal))
+    # EvoGym's damping and friction directions normalise `Edge::get_normal` again, though it is
+    # normalised already: the second division moves the last bit of about a third of all normals
+    n = _normalized(n)
     def mobile_vel(ids):  # terrain points (ids >= pm) do not move
         return jnp.where((ids < pm)[:, None], fd_vel[jnp.minimum(ids, pm - 1)], 0.0)
 
@@ -252,13 +254,12 @@ def _narrow_phase(candidates, sid, cell_corners, all_cells, all_sides, all_objec
     live = active[:, None]
     wa = w[:, None]
     # EvoGym adds each hit's forces as six updates, in this order: P += N + D_P, a -= N/2 + D_a/2,
-    # b -= N/2 + D_b/2, then P += T, a -= T/2, b -= T/2. XLA-CPU's scatter applies its updates in
-    # order, so it adds them so (a GPU's atomic scatter-add makes no promise of order)
+    # b -= N/2 + D_b/2, then P += T, a -= T/2, b -= T/2
     parts = [(normal + damp_p, wa), (normal / 2 + damp_a / 2, -wa), (normal / 2 + damp_b / 2, -wa),
              (fric, wa), (fric / 2, -wa), (fric / 2, -wa)]
     forces = jnp.stack([jnp.where(live, s * v, 0.0) for v, s in parts], 1).reshape(-1, 2)
     ids = jnp.stack([pid, a_id, b_id, pid, a_id, b_id], 1).reshape(-1)
-    return acc.at[ids].add(forces, mode="drop"), n_unordered, n_hits  # terrain ids are >= pm
+    return ids, forces, n_hits
 
 
 # margin of the corner-in-box test, far above the rounding of the narrow phase's cross products
@@ -303,12 +304,172 @@ def window_candidates(lo, hi, surf, occ, t_lo, t_hi, win: int):
     return ds_overlap.reshape(-1), sid, jnp.any(surf[:, None] & (span > win - 2))
 
 
-_narrow_phase_jit = jax.jit(_narrow_phase, static_argnames=("n_dd", "win", "pairs", "contacts"))
+_narrow_phase_jit = jax.jit(_narrow_phase, static_argnames=("contacts",))
+
+KEY_BITS = 31  # bits of the walk path per int32 key word (non-negative words compare as the bits do)
+RANK_BASE = 1 << 12  # object ranks are below this (a pair's rank is rank_a * RANK_BASE + rank_b)
+
+
+def node_areas(lo, hi, body: SimBody, terrain: Terrain, layout) -> jnp.ndarray:
+    """The box area of every internal tree node this substep, as EvoGym's `recompute_bbs` refits
+    them: [robot's | movable objects' | static objects' (fixed, from the host)]. A refit pass sets
+    every internal node from its children; after as many passes as the tallest tree is high, each
+    box is the union of its leaves' (min and max are exact in any order)."""
+    t_lo, t_hi = terrain.cell_lo[layout].astype(lo.dtype), terrain.cell_hi[layout].astype(lo.dtype)
+    children = jnp.concatenate([body.node_children, terrain.dyn_children[layout]])  # (N, 2)
+    n = children.shape[0]
+
+    def refit(_, boxes):
+        n_lo, n_hi = boxes
+        all_lo = jnp.concatenate([lo, n_lo, t_lo])
+        all_hi = jnp.concatenate([hi, n_hi, t_hi])
+        return (jnp.minimum(all_lo[children[:, 0]], all_lo[children[:, 1]]),
+                jnp.maximum(all_hi[children[:, 0]], all_hi[children[:, 1]]))
+
+    zeros = jnp.zeros((n, 2), lo.dtype)
+    levels = jnp.maximum(body.tree_levels, terrain.dyn_levels[layout])
+    n_lo, n_hi = jax.lax.fori_loop(0, levels, refit, (zeros, zeros))
+    ext = n_hi - n_lo
+    return jnp.concatenate([ext[:, 0] * ext[:, 1], terrain.static_area[layout].astype(lo.dtype)])
+
+
+def walk_keys(a, b, tables) -> tuple:
+    """Sort keys of leaf visits (a, b) in EvoGym's tree-walk order (`resolve_collisions`).
+
+    EvoGym walks the object pairs i <= j in its object order and, inside a pair, descends the two
+    trees from their roots: at two internal nodes the one of larger area (the first on ties), at a
+    leaf the other tree, child a before child b. Areas shrink down a path, so the walk merges the two
+    root-to-leaf paths by area, largest first, the first tree's node first on ties: a visit's path is
+    that merge's sequence of child bits, and visits come in the lexicographic order of their paths.
+    The key is (pair rank, path bits packed from the most significant end of KEY_BITS-bit words)."""
+    rank, depth, anc, bits, area = (tables[k] for k in ("rank", "depth", "anc", "bits", "area"))
+    d = anc.shape[1]
+    slot = jnp.arange(d)
+    da, db = depth[a], depth[b]
+    va, vb = slot[None] < da[:, None], slot[None] < db[:, None]  # (n, D)
+    area_a, area_b = area[anc[a]], area[anc[b]]  # (n, D)
+    # position of each path bit in the merge: its index plus the other path's nodes that go first
+    before_a = jnp.sum(vb[:, None, :] & (area_b[:, None, :] > area_a[:, :, None]), axis=2)
+    before_b = jnp.sum(va[:, :, None] & (area_a[:, :, None] >= area_b[:, None, :]), axis=1)
+    pos_a, pos_b = slot[None] + before_a, slot[None] + before_b
+    n_words = -(-2 * d // KEY_BITS)
+    words = []
+    for w in range(n_words):
+        def packed(pos, valid, bit):
+            here = valid & (pos // KEY_BITS == w)
+            shift = (KEY_BITS - 1) - pos % KEY_BITS
+            return jnp.sum(jnp.where(here, bit << jnp.maximum(shift, 0), 0), axis=1)
+        words.append(packed(pos_a, va, bits[a]) + packed(pos_b, vb, bits[b]))
+    return (rank[a] * RANK_BASE + rank[b],) + tuple(words)
+
+
+def _key_after(keys: tuple, threshold: tuple) -> jnp.ndarray:
+    """keys > threshold, lexicographically."""
+    gt = jnp.zeros(keys[0].shape, bool)
+    eq = jnp.ones(keys[0].shape, bool)
+    for k, t in zip(keys, threshold):
+        gt = gt | (eq & (k > t))
+        eq = eq & (k == t)
+    return gt
+
+
+def _visits(sel, c, sid, *, n_dd: int, win: int):
+    """Decode candidate indices into leaf visits (a, b): the candidates are [moving-moving pairs i < j
+    | moving-terrain window slots], then the same again reversed (kept for pairs inside one object
+    only: EvoGym's walk of an object against itself meets both (x, y) and (y, x)). A pair of two
+    objects is oriented as EvoGym's walk takes it: the earlier object in its order first."""
+    cd = c["lo"].shape[0]
+    n_ds = sid.size
+    n1 = n_dd + n_ds
+    rev = sel >= n1
+    base = jnp.where(rev, sel - n1, sel)
+    iu, ju = np.triu_indices(cd, k=1)
+    is_dd = base < n_dd
+    k_dd = jnp.clip(base, 0, n_dd - 1)
+    k_ds = jnp.clip(base - n_dd, 0, n_ds - 1)
+    first = jnp.where(is_dd, jnp.asarray(iu, dtype=jnp.int32)[k_dd], k_ds // (win * win))
+    second = jnp.where(is_dd, jnp.asarray(ju, dtype=jnp.int32)[k_dd], sid.reshape(-1)[k_ds] + cd)
+    rank = c["keys"]["rank"]
+    swap = rev | (rank[second] < rank[first])
+    return jnp.where(swap, second, first), jnp.where(swap, first, second)
+
+
+def _candidates(c, dd_mask, ds_mask, sid):
+    """The candidate mask [forward | reversed]: the reversed copy keeps the pairs inside one object."""
+    cd = c["lo"].shape[0]
+    iu, ju = np.triu_indices(cd, k=1)
+    obj = c["all_objects"]
+    same_dd = obj[jnp.asarray(iu, jnp.int32)] == obj[jnp.asarray(ju, jnp.int32)]
+    same_ds = obj[:cd][:, None] == obj[jnp.maximum(sid, 0) + cd]
+    forward = jnp.concatenate([dd_mask, ds_mask])
+    return jnp.concatenate([forward, forward & jnp.concatenate([same_dd, same_ds.reshape(-1)])])
+
+
+def _ordered_contact(c, dd_mask, ds_mask, sid, fd_vel, capacity: Capacity):
+    """Every leaf visit's forces, added in EvoGym's walk order (`walk_keys`), in chunks.
+
+    Each chunk takes the next `capacity.pairs / 2` visits in key order: it streams over the
+    candidates in blocks of that size (index order), keeps the smallest keys above the last chunk's
+    and resolves them, their hits `capacity.contacts` at a time. So no buffer can overflow and the
+    chunk sizes set only the speed: the visits and their order do not depend on them. A substep whose
+    visits fit one chunk (nearly all) streams one block."""
+    n_dd = dd_mask.shape[0]
+    win = capacity.window
+    cand = _candidates(c, dd_mask, ds_mask, sid)
+    n_total = jnp.sum(cand.astype(jnp.int32))
+    h = capacity.pairs // 2
+    n_keys = 1 + -(-2 * c["keys"]["anc"].shape[1] // KEY_BITS)
+    top = jnp.iinfo(jnp.int32).max
+    args = (c["cell_corners"], c["all_cells"], c["all_sides"], fd_vel)
+
+    def next_visits(threshold):
+        def block(carry):
+            keys, a, b, valid, i = carry
+            sel, _ = compact(cand, h, i * h)
+            fresh = i * h + jnp.arange(h) < n_total
+            na, nb = _visits(sel, c, sid, n_dd=n_dd, win=win)
+            nkeys = walk_keys(na, nb, c["keys"])
+            fresh = fresh & _key_after(nkeys, threshold)
+            all_valid = jnp.concatenate([valid, fresh])
+            merged = jax.lax.sort(((~all_valid).astype(jnp.int32),)
+                                  + tuple(jnp.concatenate([k, nk]) for k, nk in zip(keys, nkeys))
+                                  + (jnp.concatenate([a, na]), jnp.concatenate([b, nb])),
+                                  num_keys=1 + n_keys)
+            out = tuple(m[:h] for m in merged)
+            return out[1:1 + n_keys], out[1 + n_keys], out[2 + n_keys], out[0] == 0, i + 1
+
+        empty = (tuple(jnp.full(h, top, jnp.int32) + batched for _ in range(n_keys)), jnp.zeros(h, jnp.int32) + batched,
+                 jnp.zeros(h, jnp.int32) + batched, jnp.zeros(h, bool) | (batched > 0), batched)
+        return jax.lax.while_loop(lambda carry: carry[4] * h < n_total, block, empty)[:4]
+
+    def chunk(carry):
+        acc, threshold, done, _ = carry
+        keys, a, b, valid = next_visits(threshold)
+
+        def hits(hc):
+            acc, hit_from, _ = hc
+            acc, n_hits = _narrow_phase_jit(a, b, valid, *args, acc, hit_from, contacts=capacity.contacts)
+            return acc, hit_from + capacity.contacts, hit_from + capacity.contacts < n_hits
+
+        acc = jax.lax.while_loop(lambda hc: hc[2], hits, (acc, batched, n_total > 0))[0]
+        n_valid = jnp.sum(valid.astype(jnp.int32))
+        last = jnp.maximum(n_valid - 1, 0)
+        return acc, tuple(k[last] for k in keys), done + n_valid, n_valid > 0
+
+    # the loop constants depend on the candidates, so that under vmap they are batched from the start
+    # (else vmap traces each loop body twice to find which carries are batched)
+    batched = 0 * n_total
+    init = (jnp.zeros_like(fd_vel), tuple(jnp.full((), -1, jnp.int32) + batched for _ in range(n_keys)),
+            batched, n_total >= 0)
+    # keys are unique (two visits' paths differ where they part), so every chunk takes a visit while
+    # some are left; the last flag also ends the loop on a chunk without one (non-finite areas)
+    return jax.lax.while_loop(lambda carry: (carry[2] < n_total) & carry[3], chunk, init)[0]
 
 
 def _contact_inputs(pos: jnp.ndarray, body: SimBody, terrain: Terrain, layout) -> dict:
     """What the contact chunks (and `contact_demand`) read: each cell's corners and box, the moving
-    cells' box-overlap matrix and its unordered pairs, and the layout's terrain tables."""
+    cells' box-overlap matrix and its unordered pairs, the layout's terrain tables, and the tree
+    tables of every cell ([moving | terrain]) with this substep's node areas (`walk_keys`)."""
     dtype = pos.dtype
     pm, cd = pos.shape[0], body.cell_points.shape[0]
     t_points = terrain.points[layout].astype(dtype)
@@ -321,8 +482,21 @@ def _contact_inputs(pos: jnp.ndarray, body: SimBody, terrain: Terrain, layout) -
     iu, ju = np.triu_indices(cd, k=1)
     r = reach(corners, lo, hi, body.cell_shared)
     touch = overlap & (r | r.T)
+    d = max(body.cell_anc.shape[-1], terrain.cell_anc.shape[-1])
+
+    def widen(x):
+        return jnp.pad(x, ((0, 0), (0, d - x.shape[-1])))
+
+    keys = dict(
+        rank=jnp.concatenate([body.cell_rank, terrain.cell_rank]),
+        depth=jnp.concatenate([body.cell_depth, terrain.dyn_cell_depth[layout], terrain.cell_depth[layout]]),
+        anc=jnp.concatenate([widen(body.cell_anc), widen(terrain.dyn_cell_anc[layout]),
+                             widen(terrain.cell_anc[layout])]),
+        bits=jnp.concatenate([widen(body.cell_bits), widen(terrain.dyn_cell_bits[layout]),
+                              widen(terrain.cell_bits[layout])]),
+        area=node_areas(lo, hi, body, terrain, layout))
     return dict(
-        lo=lo, hi=hi, surf=surf, overlap=overlap,
+        lo=lo, hi=hi, surf=surf, overlap=overlap, keys=keys,
         dd_mask=touch.reshape(-1)[jnp.asarray(iu * cd + ju, dtype=jnp.int32)],  # unordered pairs i < j
         # every cell's corner positions, gathered once: pairs then copy a cell's 4 corners in one slice
         cell_corners=jnp.concatenate([corners, t_points[terrain.cell_points]]),
@@ -340,53 +514,37 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     terrain window holds (`window - 2`; a box under 0.2 wide never does, and the clamps hold a cell
     to about 0.18).
 
-    The narrow phase runs in chunks of `capacity.pairs` directed pairs and `capacity.contacts` hits,
-    in order, until every candidate pair and every hit has been resolved: no buffer can overflow, and
-    the chunk sizes set only the speed. Under vmap the loop runs until the env with the most chunks is
-    done (a vmapped `while_loop`), so a batch whose envs all fit one chunk runs the narrow phase once.
-    The narrow phase is jitted per set of sizes (`_narrow_phase_jit`): JAX traces it once and reuses
-    the jaxpr at every call site; XLA inlines the call."""
+    The leaf visits are resolved in EvoGym's walk order, in chunks (`_ordered_contact`): no buffer
+    can overflow, and the chunk sizes set only the speed. Under vmap the loops run until the env with
+    the most chunks is done (vmapped `while_loop`s). The narrow phase is jitted per chunk size
+    (`_narrow_phase_jit`): JAX traces it once and reuses the jaxpr at every call site; XLA inlines it."""
     c = _contact_inputs(pos, body, terrain, layout)
     ds_mask, sid, window_spill = window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"],
                                                    capacity.window)
-    candidates = jnp.concatenate([c["dd_mask"], ds_mask])
-    kw = dict(n_dd=c["dd_mask"].shape[0], win=capacity.window, pairs=capacity.pairs, contacts=capacity.contacts)
-    args = (candidates, sid, c["cell_corners"], c["all_cells"], c["all_sides"], c["all_objects"], fd_vel)
-    half = capacity.pairs // 2
-
-    def chunk(carry):
-        acc, pair_from, hit_from, _ = carry
-        acc, n_unordered, n_hits = _narrow_phase_jit(*args, acc, pair_from, hit_from, **kw)
-        more_hits = hit_from + capacity.contacts < n_hits  # this chunk's pairs have hits left
-        pair_from = jnp.where(more_hits, pair_from, pair_from + half)
-        hit_from = jnp.where(more_hits, hit_from + capacity.contacts, 0)
-        return acc, pair_from, hit_from, pair_from < n_unordered
-
-    zero = jnp.zeros((), jnp.int32)
-    # the flag starts from the state so that vmap batches the carry from the start (see env_substeps)
-    init = (jnp.zeros_like(fd_vel), zero, zero, jnp.isfinite(fd_vel[0, 0]) | True)
-    contact = jax.lax.while_loop(lambda carry: carry[3], chunk, init)[0]
+    contact = _ordered_contact(c, c["dd_mask"], ds_mask, sid, fd_vel, capacity)
     return contact, c["overlap"], window_spill
 
 
 def contact_demand(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
                    capacity: Capacity):
     """What one substep's contact needs (diagnostics, benchmarks/contact_hunt.py): the directed cell
-    pairs and corner hits the narrow phase finds in one chunk holding every candidate, and the widest
-    surface-cell box in voxels (floor(hi / 0.1) - floor(lo / 0.1)), against which the window of
-    `capacity.window` holds spans up to `window - 2`."""
+    pairs (two per leaf visit) and corner hits the narrow phase finds in one chunk holding every
+    candidate, and the widest surface-cell box in voxels (floor(hi / 0.1) - floor(lo / 0.1)), against
+    which the window of `capacity.window` holds spans up to `window - 2`."""
     c = _contact_inputs(pos, body, terrain, layout)
     win = capacity.window
     ds_mask, sid, _ = window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"], win)
-    candidates = jnp.concatenate([c["dd_mask"], ds_mask])
-    n = candidates.shape[0]
+    cand = _candidates(c, c["dd_mask"], ds_mask, sid)
+    n = cand.shape[0]
+    sel, n_visits = compact(cand, n)
+    a, b = _visits(sel, c, sid, n_dd=c["dd_mask"].shape[0], win=win)
+    valid = jnp.arange(n) < n_visits
     zero = jnp.zeros((), jnp.int32)
-    _, n_unordered, n_hits = _narrow_phase(candidates, sid, c["cell_corners"], c["all_cells"], c["all_sides"],
-                                           c["all_objects"], fd_vel, jnp.zeros_like(fd_vel), zero, zero,
-                                           n_dd=c["dd_mask"].shape[0], win=win, pairs=2 * n, contacts=8 * n)
+    _, n_hits = _narrow_phase(a, b, valid, c["cell_corners"], c["all_cells"], c["all_sides"], fd_vel,
+                              jnp.zeros_like(fd_vel), zero, contacts=8 * n)
     lo, hi = c["lo"], c["hi"]
     span = jnp.floor(exact_div(hi, 0.1)).astype(jnp.int32) - jnp.floor(exact_div(lo, 0.1)).astype(jnp.int32)
-    return 2 * n_unordered, n_hits, jnp.max(jnp.where(c["surf"][:, None], span, 0))
+    return 2 * n_visits, n_hits, jnp.max(jnp.where(c["surf"][:, None], span, 0))
 
 
 def instability(overlap: jnp.ndarray, body: SimBody) -> jnp.ndarray:
@@ -408,7 +566,9 @@ def _spring_and_body_forces(x, w, rest, contact, body: SimBody):
     s = jnp.where(body.edge_mask, (length - rest) * body.edge_stiffness / safe, 0.0)
     force = edge_accumulate(jnp.zeros_like(x), s[:, None] * d, body)
     force = force + mul(w, -DRAG)
-    force = force.at[:, 1].add(-GRAVITY)
+    # gravity as a traced value: as a constant, XLA's simplifier moves it behind the contact forces,
+    # ((S + D) + C) + G, where EvoGym adds ((S + D) + G) + C
+    force = jnp.stack([force[:, 0], force[:, 1] + opaque(-GRAVITY, x[:, 1])], axis=-1)
     force = force + contact
     y = x[:, 1]
     normal = jnp.where(y < 0, mul(-GROUND_K, y), 0.0)

@@ -11,6 +11,7 @@ from flax import struct
 from misco_jax.bodies import FIXED
 from misco_jax.sim.body import (ObjectTopology, as_body_grid, compile_object, max_edges, max_points,
                                 rigid_waves)
+from misco_jax.sim.bvh import BoxTree, build_tree
 from misco_jax.sim.world import PlacedObject
 
 POINT_DEGREE = 8  # a point is shared by at most 4 cells: 4 sides + 4 diagonals
@@ -21,10 +22,10 @@ class Capacity:
     """Static sizes of one compiled program: the largest body box, the contact chunks and window.
 
     Contact keeps the cell pairs in which a corner of one cell lies in the other's box
-    (`physics.reach`), then resolves them in chunks of `pairs` directed cell pairs and `contacts`
-    corner hits, in order, until every pair and hit is done (a batch runs as many chunks as its
-    busiest env needs). No buffer can overflow; the chunk sizes set only the speed, never the
-    results (the same bits whatever the sizes). `window` is the side, in voxels, of the terrain lookup
+    (`physics.reach`), then resolves them in EvoGym's tree-walk order, in chunks of `pairs / 2` leaf
+    visits (each in both directions) and `contacts` corner hits, until every visit and hit is done (a
+    batch runs as many chunks as its busiest env needs). No buffer can overflow; the chunk sizes set
+    only the speed, never the results (the same bits whatever the sizes). `window` is the side, in voxels, of the terrain lookup
     window around each moving cell: it holds any cell box spanning up to `window - 2` voxel boundaries,
     which every box under 0.1 * (window - 2) wide does; the clamps hold a cell to about 0.18
     (benchmarks/contact_hunt.py records the widest span: 2 in 1.7 million substeps). Only past that
@@ -84,6 +85,21 @@ class Terrain:
     occupancy: jnp.ndarray  # (L, GH, GW) int32 terrain cell id or -1, world voxel (x, y) at [y, x]
     dynamic_init: jnp.ndarray  # (L, Pd, 2) start positions of the movable non-robot objects
     layout_offsets: jnp.ndarray  # (L, 2) int32 (dx, dy) that produced each layout
+    # EvoGym's box trees of the non-robot objects (bvh.py; physics.walk_keys): per cell its object's
+    # rank in EvoGym's object order, its leaf's depth, the internal nodes above it from the root down
+    # (ids into the substep's node areas: the robot's, then the movable objects', then the static ones')
+    # and the child bit below each. A tree depends on the exact start positions, hence on the layout.
+    cell_rank: jnp.ndarray  # (Ct,) int32
+    cell_depth: jnp.ndarray  # (L, Ct) int32
+    cell_anc: jnp.ndarray  # (L, Ct, Dt) int32
+    cell_bits: jnp.ndarray  # (L, Ct, Dt) int32
+    dyn_cell_depth: jnp.ndarray  # (L, Cdo) int32 the movable objects' moving cells (after the robot's)
+    dyn_cell_anc: jnp.ndarray  # (L, Cdo, Dt) int32
+    dyn_cell_bits: jnp.ndarray  # (L, Cdo, Dt) int32
+    dyn_children: jnp.ndarray  # (L, Nd, 2) int32 children of the movable objects' internal nodes, as
+    # ids into [moving cells | internal nodes (robot's, movable objects') | terrain cells]
+    dyn_levels: jnp.ndarray  # (L,) int32 height of the tallest movable-object tree
+    static_area: jnp.ndarray  # (L, Ns) area of each static object's internal node (they never move)
 
 
 @struct.dataclass
@@ -116,6 +132,16 @@ class SimBody:
     n_actuators: jnp.ndarray  # () int32
     grid: jnp.ndarray  # (H, W) int32 body, padded with 0 (for rendering and logging)
     grid_shape: jnp.ndarray  # (2,) int32 the body's own height and width
+    # the robot's box tree (bvh.py; the objects' are in Terrain): ranks in EvoGym's object order for
+    # every moving cell (the robot is 0), and for the robot's cells their leaf depth, the internal
+    # nodes above (ids 0 .. Cr - 2 of the node areas) and the child bits; children of the robot's
+    # internal nodes as ids into [moving cells | internal nodes | terrain cells]
+    cell_rank: jnp.ndarray  # (Cd,) int32
+    cell_depth: jnp.ndarray  # (Cr,) int32
+    cell_anc: jnp.ndarray  # (Cr, Cr - 1) int32
+    cell_bits: jnp.ndarray  # (Cr, Cr - 1) int32
+    node_children: jnp.ndarray  # (Cr - 1, 2) int32
+    tree_levels: jnp.ndarray  # () int32 height of the robot's tree
 
 
 @dataclasses.dataclass(frozen=True)
@@ -187,6 +213,43 @@ def moving_objects(spec: WorldSpec, capacity: Capacity) -> list[MovingObject]:
     return out
 
 
+def robot_nodes(capacity: Capacity) -> int:
+    """Internal-node slots of the robot's tree (a tree of n leaves has n - 1), at least one."""
+    return max(capacity.cells - 1, 1)
+
+
+def object_rank(spec: WorldSpec, obj: PlacedObject) -> int:
+    """An object's place in EvoGym's object order: the robot is 0, then the layout's sorted objects."""
+    return 1 + [o.name for o in spec.layouts[0]].index(obj.name)
+
+
+def _cell_boxes(topo: ObjectTopology, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    corners = pos[topo.cell_points]
+    return corners.min(axis=1), corners.max(axis=1)
+
+
+def _tree_paths(tree: BoxTree, n_cells: int, area_base: int, depth_slots: int):
+    """Each object cell's leaf depth, the ids of the node areas above it and its child bits, padded."""
+    depth, anc, bits = tree.paths(n_cells)
+    out_anc = np.zeros((n_cells, depth_slots), np.int64)
+    out_bits = np.zeros((n_cells, depth_slots), np.int64)
+    d = anc.shape[1]
+    if d > depth_slots:  # a guard: the slots are sized from the trees
+        raise ValueError(f"box tree of depth {d} over {depth_slots} slots")
+    out_anc[:, :d] = anc + area_base
+    out_bits[:, :d] = bits
+    return depth, out_anc, out_bits
+
+
+def _tree_children(tree: BoxTree, cell_box: np.ndarray, node_box_base: int) -> np.ndarray:
+    """Children of the internal nodes as box ids: a leaf's cell via cell_box, an internal node k as
+    node_box_base + k."""
+    nl = tree.n_leaves
+    ids = np.where(tree.children < nl, cell_box[tree.leaf_cell[np.minimum(tree.children, nl - 1)]],
+                   node_box_base + tree.children - nl)
+    return ids.reshape(-1, 2)
+
+
 def build_terrain(spec: WorldSpec, capacity: Capacity = Capacity()) -> Terrain:
     """The terrain tables of a world: its all-fixed objects, then the all-fixed surface cells of the objects
     that mix fixed and moving cells (whose points are part of the state, after the robot's)."""
@@ -231,6 +294,7 @@ def build_terrain(spec: WorldSpec, capacity: Capacity = Capacity()) -> Terrain:
         dynamics = [o for o in layout if not o.is_static]
         dyn.append(np.concatenate([compile_object(o.grid, o.connections).positions(o.x, o.y) for o in dynamics])
                    if dynamics else np.zeros((0, 2)))
+    trees = _object_trees(spec, capacity, moving, topos, mixed, n_terrain=len(cell_points))
     gw = max(int(xy[:, 0].max()) for xy in occ) + 1
     gh = max(int(xy[:, 1].max()) for xy in occ) + 1
     grids = np.full((len(occ), gh, gw), -1, dtype=np.int32)
@@ -250,7 +314,101 @@ def build_terrain(spec: WorldSpec, capacity: Capacity = Capacity()) -> Terrain:
         occupancy=jnp.asarray(grids),
         dynamic_init=jnp.asarray(np.stack(dyn)),
         layout_offsets=jnp.asarray(np.array(spec.layout_offsets, dtype=np.int32)),
+        **{k: jnp.asarray(v) for k, v in trees.items()},
     )
+
+
+def _object_trees(spec: WorldSpec, capacity: Capacity, moving: list[MovingObject], static_topos, mixed,
+                  n_terrain: int) -> dict:
+    """The Terrain's tree tables (see its fields): every non-robot object's tree, per layout."""
+    statics0 = spec.static_objects
+    cr, nr = capacity.cells, robot_nodes(capacity)
+    dyn_cells = [moving_cells(m.topo) for m in moving]
+    cd = cr + sum(int(c.sum()) for c in dyn_cells)
+    nd = sum(max(int(m.topo.cell_surface.sum()) - 1, 0) for m in moving)
+    terrain_box = cd + nr + nd  # box id of terrain cell 0
+    # terrain cell index of each static object's surface cells, then of the mixed objects' fixed ones
+    t_index, base = [], 0
+    for t in static_topos:
+        idx = np.full(t.n_cells, -1, np.int64)
+        idx[t.cell_surface] = base + np.arange(int(t.cell_surface.sum()))
+        t_index.append(idx)
+        base += int(t.cell_surface.sum())
+    mixed_index = {}
+    for o, t, keep in mixed:
+        idx = np.full(t.n_cells, -1, np.int64)
+        idx[keep] = base + np.arange(int(keep.sum()))
+        mixed_index[o.name] = idx
+        base += int(keep.sum())
+    cell_rank = np.zeros(n_terrain, np.int64)
+    for o, idx in zip(statics0, t_index):
+        cell_rank[idx[idx >= 0]] = object_rank(spec, o)
+    for m in moving:
+        if m.obj.name in mixed_index:
+            idx = mixed_index[m.obj.name]
+            cell_rank[idx[idx >= 0]] = object_rank(spec, m.obj)
+
+    per_layout = []
+    for layout in spec.layouts:
+        by_name = {o.name: o for o in layout}
+        trees = {}
+        for o in statics0 + tuple(m.obj for m in moving):
+            placed_o = by_name[o.name]
+            topo = compile_object(placed_o.grid, placed_o.connections)
+            lo, hi = _cell_boxes(topo, topo.positions(placed_o.x, placed_o.y))
+            trees[o.name] = (topo, build_tree(topo.cell_rc, topo.cell_side_surface, lo, hi), lo, hi)
+        per_layout.append(trees)
+    depth_slots = max([1] + [max(int(tr.paths(tp.n_cells)[0].max()), 1) for trees in per_layout
+                             for tp, tr, _, _ in trees.values()])
+
+    out = {k: [] for k in ("cell_depth", "cell_anc", "cell_bits", "dyn_cell_depth", "dyn_cell_anc",
+                           "dyn_cell_bits", "dyn_children", "dyn_levels", "static_area")}
+    for trees in per_layout:
+        depth = np.full(n_terrain, -1, np.int64)
+        anc = np.zeros((n_terrain, depth_slots), np.int64)
+        bits = np.zeros((n_terrain, depth_slots), np.int64)
+        d_depth = np.full(cd - cr, -1, np.int64)
+        d_anc = np.zeros((cd - cr, depth_slots), np.int64)
+        d_bits = np.zeros((cd - cr, depth_slots), np.int64)
+        children, areas, levels = [np.zeros((0, 2), np.int64)], [np.zeros(0)], 0
+        node = nr  # area id of the next movable-object internal node
+        c0 = 0
+        for m, cells in zip(moving, dyn_cells):
+            topo, tree, _, _ = trees[m.obj.name]
+            cell_box = np.full(topo.n_cells, -1, np.int64)
+            cell_box[cells] = cr + c0 + np.arange(int(cells.sum()))
+            if m.obj.name in mixed_index:
+                idx = mixed_index[m.obj.name]
+                cell_box[idx >= 0] = terrain_box + idx[idx >= 0]
+            dep, a, b = _tree_paths(tree, topo.n_cells, node, depth_slots)
+            rows = c0 + np.arange(int(cells.sum()))
+            d_depth[rows], d_anc[rows], d_bits[rows] = dep[cells], a[cells], b[cells]
+            if m.obj.name in mixed_index:
+                idx = mixed_index[m.obj.name]
+                depth[idx[idx >= 0]], anc[idx[idx >= 0]], bits[idx[idx >= 0]] = dep[idx >= 0], a[idx >= 0], b[idx >= 0]
+            children.append(_tree_children(tree, cell_box, cd + node))
+            levels = max(levels, int(dep.max()))
+            node += len(tree.children)
+            c0 += int(cells.sum())
+        for o, idx in zip(statics0, t_index):
+            topo, tree, lo, hi = trees[o.name]
+            dep, a, b = _tree_paths(tree, topo.n_cells, node + sum(len(x) for x in areas), depth_slots)
+            depth[idx[idx >= 0]], anc[idx[idx >= 0]], bits[idx[idx >= 0]] = dep[idx >= 0], a[idx >= 0], b[idx >= 0]
+            nlo, nhi = tree.boxes(lo[tree.leaf_cell], hi[tree.leaf_cell])
+            areas.append((nhi[:, 0] - nlo[:, 0]) * (nhi[:, 1] - nlo[:, 1]))
+        if node != nr + nd:  # a guard
+            raise ValueError("movable-object tree sizes disagree")
+        for k, v in (("cell_depth", depth), ("cell_anc", anc), ("cell_bits", bits), ("dyn_cell_depth", d_depth),
+                     ("dyn_cell_anc", d_anc), ("dyn_cell_bits", d_bits),
+                     ("dyn_children", np.concatenate(children)), ("dyn_levels", levels),
+                     ("static_area", np.concatenate(areas))):
+            out[k].append(v)
+    res = {k: np.stack(v) for k, v in out.items()}
+    for k in res:
+        if k != "static_area":
+            res[k] = res[k].astype(np.int32)
+    res["cell_rank"] = cell_rank.astype(np.int32)
+    return res
 
 
 def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), start=None) -> dict:
@@ -343,6 +501,23 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
     robot_init[: robot.n_points] = robot.positions(x, y)
     robot_init[robot.n_points:] = robot_init[0]  # padded points sit on a real one and never move
 
+    # the robot's box tree, from its start positions (ties between equal areas depend on their bits)
+    nr = robot_nodes(capacity)
+    r_lo, r_hi = _cell_boxes(robot, robot_init[: robot.n_points])
+    r_tree = build_tree(robot.cell_rc, robot.cell_side_surface, r_lo, r_hi)
+    r_depth, r_anc, r_bits = _tree_paths(r_tree, robot.n_cells, 0, nr)
+    cell_depth = np.full(cr, -1, np.int32)
+    cell_anc = np.zeros((cr, nr), np.int32)
+    cell_bits = np.zeros((cr, nr), np.int32)
+    cell_depth[: robot.n_cells], cell_anc[: robot.n_cells], cell_bits[: robot.n_cells] = r_depth, r_anc, r_bits
+    node_children = np.zeros((nr, 2), np.int32)
+    node_children[: len(r_tree.children)] = _tree_children(r_tree, np.arange(robot.n_cells), cm)
+    cell_rank = np.zeros(cm, np.int32)
+    c0 = cr
+    for m, cells in zip(moving, dyn_cells):
+        cell_rank[c0:c0 + int(cells.sum())] = object_rank(spec, m.obj)
+        c0 += int(cells.sum())
+
     act_mask = np.zeros(cr, dtype=bool)
     act_mask[: len(robot.actuator_cells)] = True
     padded_grid = np.zeros((capacity.height, capacity.width), dtype=np.int32)
@@ -358,4 +533,6 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
         unstable_pairs=unstable, n_surface=np.int32(surf.sum()), actuator_mask=act_mask,
         n_actuators=np.int32(len(robot.actuator_cells)), grid=padded_grid,
         grid_shape=np.array(grid.shape, dtype=np.int32),
+        cell_rank=cell_rank, cell_depth=cell_depth, cell_anc=cell_anc, cell_bits=cell_bits,
+        node_children=node_children, tree_levels=np.int32(max(int(r_depth.max()), 0)),
     )

@@ -1,12 +1,11 @@
 """How tests/data/evogym_bits.npz was made: EvoGym 2.0.0's own float64 positions (not the float32 of the
-recordings) for the first steps of a trimmed shared case, to test the contact arithmetic bit for bit.
+recordings) of every robot and moving object, for the first steps of trimmed cases in tests/data, to
+test the simulator bit for bit (contact in EvoGym's tree-walk order, the clamps, RK4).
 
     python tests/data/make_evogym_bits.py      # needs EvoGym (DEVELOPERS.md has the build recipe)
 
 EvoGym's Python `pos_at_time` divides by the voxel size; the C++ method under it returns the simulator's
-own values, which this reads. Stores the robot and Traverser-v0's block_5 (a 2x2 rigid block that starts
-exactly on the pit floor with its corners on voxel boundaries, so several contact forces meet at each of
-its bottom points in every substep of its first steps)."""
+own values, which this reads. Each case runs in a fresh EvoGym env; keys are CASE/OBJECT, (T+1, 2, n)."""
 import os
 import warnings
 
@@ -16,31 +15,39 @@ import evogym.envs  # noqa: F401
 from evogym.sim import EvoSim
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-CASE = "Traverser-v0__s1__sine"
-STEPS = 14  # at step 15 block_5 first differs from EvoGym in the last bit
-OBJECTS = ("robot", "block_5")
+CASES = (  # (case, steps); the large scenes are kept short to keep the file small
+    ("parity/Walker-v0__s0__sine", 60),  # ground contact, self-contact of the body
+    ("parity/Carrier-v0__walker__hold", 60),  # the robot carries a package
+    ("parity_suite/Traverser-v0__s1__sine", 30),  # 27 blocks in a pit, several forces per point
+    ("parity_suite/BridgeWalker-v0__s0__sine", 20),  # a soft bridge with fixed cells
+    ("parity_suite/CaveCrawler-v0__walker__sine", 20),  # soft terrain above and below
+)
 
 
 def main() -> None:
-    ref = np.load(os.path.join(HERE, "parity_suite", CASE + ".npz"))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        env = gym.make(str(ref["task"]), body=np.asarray(ref["body"]))
-    env.reset()
-    sim = env.unwrapped.sim
-    frames = [np.array(super(EvoSim, sim).pos_at_time(0))]
-    for t in range(STEPS):
-        env.step(ref["actions"][t])
-        frames.append(np.array(super(EvoSim, sim).pos_at_time(sim.get_time())))
-    pos = np.stack(frames)
-    names = ["robot"] + sorted(n for n in env.unwrapped.world.objects if n != "robot")  # model §1.9
-    counts = [sim.object_pos_at_time(0, n).shape[1] for n in names]
-    starts = np.concatenate([[0], np.cumsum(counts)])
-    out = {"case": CASE}
-    for n in OBJECTS:
-        i = names.index(n)
-        out[n] = pos[:, :, starts[i]:starts[i + 1]]
-    np.savez_compressed(os.path.join(HERE, "evogym_bits.npz"), **out)
+    out = {}
+    for case, steps in CASES:
+        ref = np.load(os.path.join(HERE, case + ".npz"))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            env = gym.make(str(ref["task"]), body=np.asarray(ref["body"]))
+        env.reset()
+        sim = env.unwrapped.sim
+        frames = [np.array(super(EvoSim, sim).pos_at_time(0))]
+        for t in range(steps):
+            env.step(ref["actions"][t])
+            frames.append(np.array(super(EvoSim, sim).pos_at_time(sim.get_time())))
+        pos = np.stack(frames)
+        names = ["robot"] + sorted(n for n in env.unwrapped.world.objects if n != "robot")  # model §1.9
+        counts = [sim.object_pos_at_time(0, n).shape[1] for n in names]
+        starts = np.concatenate([[0], np.cumsum(counts)])
+        for i, n in enumerate(names):
+            p = pos[:, :, starts[i]:starts[i + 1]]
+            if n == "robot" or np.any(p != p[:1]):  # the robot and every object that moves
+                out[f"{os.path.basename(case)}/{n}"] = p
+    tmp = os.path.join(HERE, "evogym_bits.tmp.npz")
+    np.savez_compressed(tmp, **out)
+    os.replace(tmp, os.path.join(HERE, "evogym_bits.npz"))
 
 
 if __name__ == "__main__":
