@@ -62,9 +62,9 @@ def test_vmap_equals_one_at_a_time(env, bodies):
 
 
 def test_contact_chunks_change_speed_not_results(env, bodies):
-    """The narrow phase runs in chunks of `Capacity.pairs` directed pairs and `contacts` hits until
-    every pair and hit is done: chunks of 4 pairs and 1 hit (many chunks in nearly every substep, each
-    hit its own) and the default give the same bits, also under a nested vmap (the population x envs
+    """The narrow phase runs in chunks of `Capacity.pairs / 2` leaf visits (in EvoGym's walk order)
+    and `contacts` hits until every visit and hit is done: chunks of 2 visits and 1 hit (many chunks
+    in nearly every substep, each hit its own) and the default give the same bits, also under a nested vmap (the population x envs
     layout of PPO), where the loop runs until the busiest env of both axes is done."""
     params = env.make_batch_params(bodies[:8])
     want = _rollout(env, params, 10, batched=True)

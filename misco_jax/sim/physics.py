@@ -358,7 +358,7 @@ def walk_keys(a, b, tables) -> tuple:
         def packed(pos, valid, bit):
             here = valid & (pos // KEY_BITS == w)
             shift = (KEY_BITS - 1) - pos % KEY_BITS
-            return jnp.sum(jnp.where(here, bit << jnp.maximum(shift, 0), 0), axis=1)
+            return jnp.sum(jnp.where(here, bit << shift, 0), axis=1)
         words.append(packed(pos_a, va, bits[a]) + packed(pos_b, vb, bits[b]))
     return (rank[a] * RANK_BASE + rank[b],) + tuple(words)
 
@@ -411,8 +411,9 @@ def _ordered_contact(c, dd_mask, ds_mask, sid, fd_vel, capacity: Capacity):
     Each chunk takes the next `capacity.pairs / 2` visits in key order: it streams over the
     candidates in blocks of that size (index order), keeps the smallest keys above the last chunk's
     and resolves them, their hits `capacity.contacts` at a time. So no buffer can overflow and the
-    chunk sizes set only the speed: the visits and their order do not depend on them. A substep whose
-    visits fit one chunk (nearly all) streams one block."""
+    chunk sizes set only the speed: the visits and their order do not depend on them. A substep of n
+    visits streams about (n / chunk)^2 blocks: one on Walker-v0's bodies, tens on the large scenes
+    (Traverser-v0 about 130 visits at rest, 81 blocks; DEVELOPERS.md, "Parity")."""
     n_dd = dd_mask.shape[0]
     win = capacity.window
     cand = _candidates(c, dd_mask, ds_mask, sid)

@@ -22,10 +22,10 @@ class Capacity:
     """Static sizes of one compiled program: the largest body box, the contact chunks and window.
 
     Contact keeps the cell pairs in which a corner of one cell lies in the other's box
-    (`physics.reach`), then resolves them in EvoGym's tree-walk order, in chunks of `pairs / 2` leaf
-    visits (each in both directions) and `contacts` corner hits, until every visit and hit is done (a
-    batch runs as many chunks as its busiest env needs). No buffer can overflow; the chunk sizes set
-    only the speed, never the results (the same bits whatever the sizes). `window` is the side, in voxels, of the terrain lookup
+    (`physics.reach`), then resolves them in EvoGym's tree-walk order, in chunks of `pairs / 2`
+    leaf visits (each in both directions) and `contacts` corner hits, until every visit and hit is
+    done (a batch runs as many chunks as its busiest env needs). No buffer can overflow; the chunk
+    sizes set only the speed, never the results (the same bits whatever the sizes). `window` is the side, in voxels, of the terrain lookup
     window around each moving cell: it holds any cell box spanning up to `window - 2` voxel boundaries,
     which every box under 0.1 * (window - 2) wide does; the clamps hold a cell to about 0.18
     (benchmarks/contact_hunt.py records the widest span: 2 in 1.7 million substeps). Only past that
@@ -43,7 +43,7 @@ class Capacity:
             if not isinstance(v, (int, np.integer)) or v <= 0:
                 raise ValueError(f"Capacity.{f} must be a positive integer, got {v!r}")
         if self.pairs % 2:
-            raise ValueError(f"Capacity.pairs must be even (each unordered pair runs in both directions), "
+            raise ValueError(f"Capacity.pairs must be even (each leaf visit runs in both directions), "
                              f"got {self.pairs}")
         if self.window < 4:
             raise ValueError("Capacity.window must be at least 4 voxels (a clamped cell spans up to 0.18)")
@@ -134,13 +134,13 @@ class SimBody:
     grid_shape: jnp.ndarray  # (2,) int32 the body's own height and width
     # the robot's box tree (bvh.py; the objects' are in Terrain): ranks in EvoGym's object order for
     # every moving cell (the robot is 0), and for the robot's cells their leaf depth, the internal
-    # nodes above (ids 0 .. Cr - 2 of the node areas) and the child bits; children of the robot's
-    # internal nodes as ids into [moving cells | internal nodes | terrain cells]
+    # nodes above (ids 0 .. Nr - 1 of the node areas, Nr = max(Cr - 1, 1)) and the child bits;
+    # children of the robot's internal nodes as ids into [moving cells | internal nodes | terrain cells]
     cell_rank: jnp.ndarray  # (Cd,) int32
     cell_depth: jnp.ndarray  # (Cr,) int32
-    cell_anc: jnp.ndarray  # (Cr, Cr - 1) int32
-    cell_bits: jnp.ndarray  # (Cr, Cr - 1) int32
-    node_children: jnp.ndarray  # (Cr - 1, 2) int32
+    cell_anc: jnp.ndarray  # (Cr, Nr) int32
+    cell_bits: jnp.ndarray  # (Cr, Nr) int32
+    node_children: jnp.ndarray  # (Nr, 2) int32
     tree_levels: jnp.ndarray  # () int32 height of the robot's tree
 
 
@@ -348,15 +348,18 @@ def _object_trees(spec: WorldSpec, capacity: Capacity, moving: list[MovingObject
             idx = mixed_index[m.obj.name]
             cell_rank[idx[idx >= 0]] = object_rank(spec, m.obj)
 
-    per_layout = []
+    per_layout, built = [], {}  # an object at the same place in two layouts has the same tree
     for layout in spec.layouts:
         by_name = {o.name: o for o in layout}
         trees = {}
         for o in statics0 + tuple(m.obj for m in moving):
             placed_o = by_name[o.name]
-            topo = compile_object(placed_o.grid, placed_o.connections)
-            lo, hi = _cell_boxes(topo, topo.positions(placed_o.x, placed_o.y))
-            trees[o.name] = (topo, build_tree(topo.cell_rc, topo.cell_side_surface, lo, hi), lo, hi)
+            key = (o.name, placed_o.x, placed_o.y)
+            if key not in built:
+                topo = compile_object(placed_o.grid, placed_o.connections)
+                lo, hi = _cell_boxes(topo, topo.positions(placed_o.x, placed_o.y))
+                built[key] = (topo, build_tree(topo.cell_rc, topo.cell_side_surface, lo, hi), lo, hi)
+            trees[o.name] = built[key]
         per_layout.append(trees)
     depth_slots = max([1] + [max(int(tr.paths(tp.n_cells)[0].max()), 1) for trees in per_layout
                              for tp, tr, _, _ in trees.values()])
