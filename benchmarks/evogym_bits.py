@@ -22,8 +22,10 @@ import tempfile
 import numpy as np
 
 
-def record(case: str, steps: int, out: str) -> None:
-    """EvoGym's float64 positions of every object for the case's first steps (in this interpreter)."""
+def evogym_positions(case: str, steps: int) -> tuple[np.ndarray, list, np.ndarray, dict]:
+    """EvoGym's own float64 positions of every object for a case's first steps (up to its termination),
+    in this interpreter: (pos (T+1, 2, n), object names in EvoGym's order, their point counts, and what
+    EvoGym drew at reset from Python's random, for the replay)."""
     import warnings
 
     import gymnasium as gym
@@ -46,13 +48,19 @@ def record(case: str, steps: int, out: str) -> None:
         if terminated:
             break
     names = ["robot"] + sorted(n for n in u.world.objects if n != "robot")  # EvoGym's order
-    extra = {}  # what EvoGym drew at reset (from Python's random), for the replay
+    extra = {}
     if task == "Catcher-v0":
         extra["package_offset"] = np.array([u.offsetx, u.offsety])
     if task == "BidirectionalWalker-v0":
         extra["goals"] = np.array([g.x_goal for g in u.goals])
-    np.savez(out, pos=np.stack(frames), names=np.array(names),
-             counts=np.array([sim.object_pos_at_time(0, n).shape[1] for n in names]), **extra)
+    counts = np.array([sim.object_pos_at_time(0, n).shape[1] for n in names])
+    return np.stack(frames), names, counts, extra
+
+
+def record(case: str, steps: int, out: str) -> None:
+    """`evogym_positions` of a case, saved for `compare` (run in a fresh interpreter per case)."""
+    pos, names, counts, extra = evogym_positions(case, steps)
+    np.savez(out, pos=pos, names=np.array(names), counts=counts, **extra)
 
 
 def compare(case: str, evo: str) -> dict:

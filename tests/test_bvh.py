@@ -3,11 +3,13 @@ import json
 import os
 
 import numpy as np
+import pytest
 
 import misco_jax
 from misco_jax.bodies import sample_robot
 from misco_jax.sim.body import compile_object
 from misco_jax.sim.bvh import StdUnorderedSet, build_tree
+from misco_jax.sim.world import load_world
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
 
@@ -51,3 +53,19 @@ def test_trees_of_bodies_and_worlds():
             topo = compile_object(o.grid, o.connections)
             c = topo.positions(o.x, o.y)[topo.cell_points]
             _check_tree(topo, build_tree(topo.cell_rc, topo.cell_side_surface, c.min(1), c.max(1)))
+
+
+def test_a_world_object_must_be_connected(tmp_path):
+    # EvoGym refuses an object whose neighbours do not join its cells into one piece; so does load_world
+    def world(indices, neighbors):
+        obj = {"indices": indices, "types": [5] * len(indices), "neighbors": neighbors}
+        path = tmp_path / "w.json"
+        path.write_text(json.dumps({"grid_width": 4, "grid_height": 2, "objects": {"ground": obj}}))
+        return str(path)
+
+    _, (obj,) = load_world(world([0, 1, 2], {"0": [1], "1": [0, 2], "2": [1]}))
+    assert obj.grid.shape == (1, 3) and len(obj.connections) == 2
+    with pytest.raises(ValueError, match="not connected"):  # cell 2 touches cell 1 but is not joined to it
+        load_world(world([0, 1, 2], {"0": [1], "1": [0]}))
+    with pytest.raises(ValueError, match="not connected"):  # cells 1 and 3 are not even adjacent
+        load_world(world([0, 1, 3], {"0": [1], "1": [0]}))

@@ -383,12 +383,12 @@ def _visits(sel, c, sid, *, n_dd: int, win: int):
     n1 = n_dd + n_ds
     rev = sel >= n1
     base = jnp.where(rev, sel - n1, sel)
-    iu, ju = np.triu_indices(cd, k=1)
+    iu, ju = c["pairs"]
     is_dd = base < n_dd
     k_dd = jnp.clip(base, 0, n_dd - 1)
     k_ds = jnp.clip(base - n_dd, 0, n_ds - 1)
-    first = jnp.where(is_dd, jnp.asarray(iu, dtype=jnp.int32)[k_dd], k_ds // (win * win))
-    second = jnp.where(is_dd, jnp.asarray(ju, dtype=jnp.int32)[k_dd], sid.reshape(-1)[k_ds] + cd)
+    first = jnp.where(is_dd, iu[k_dd], k_ds // (win * win))
+    second = jnp.where(is_dd, ju[k_dd], sid.reshape(-1)[k_ds] + cd)
     rank = c["keys"]["rank"]
     swap = rev | (rank[second] < rank[first])
     return jnp.where(swap, second, first), jnp.where(swap, first, second)
@@ -397,9 +397,9 @@ def _visits(sel, c, sid, *, n_dd: int, win: int):
 def _candidates(c, dd_mask, ds_mask, sid):
     """The candidate mask [forward | reversed]: the reversed copy keeps the pairs inside one object."""
     cd = c["lo"].shape[0]
-    iu, ju = np.triu_indices(cd, k=1)
+    iu, ju = c["pairs"]
     obj = c["all_objects"]
-    same_dd = obj[jnp.asarray(iu, jnp.int32)] == obj[jnp.asarray(ju, jnp.int32)]
+    same_dd = obj[iu] == obj[ju]
     same_ds = obj[:cd][:, None] == obj[jnp.maximum(sid, 0) + cd]
     forward = jnp.concatenate([dd_mask, ds_mask])
     return jnp.concatenate([forward, forward & jnp.concatenate([same_dd, same_ds.reshape(-1)])])
@@ -499,6 +499,7 @@ def _contact_inputs(pos: jnp.ndarray, body: SimBody, terrain: Terrain, layout) -
     return dict(
         lo=lo, hi=hi, surf=surf, overlap=overlap, keys=keys,
         dd_mask=touch.reshape(-1)[jnp.asarray(iu * cd + ju, dtype=jnp.int32)],  # unordered pairs i < j
+        pairs=(jnp.asarray(iu, jnp.int32), jnp.asarray(ju, jnp.int32)),  # the moving cells of each of them
         # every cell's corner positions, gathered once: pairs then copy a cell's 4 corners in one slice
         cell_corners=jnp.concatenate([corners, t_points[terrain.cell_points]]),
         all_cells=jnp.concatenate([body.cell_points, terrain.cell_ids]),  # one id space (Terrain.cell_ids)

@@ -223,8 +223,9 @@ def object_rank(spec: WorldSpec, obj: PlacedObject) -> int:
     return 1 + [o.name for o in spec.layouts[0]].index(obj.name)
 
 
-def _cell_boxes(topo: ObjectTopology, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    corners = pos[topo.cell_points]
+def _cell_boxes(cell_points: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The box (lo, hi) of each cell from its corners' point ids and the point positions."""
+    corners = pos[cell_points]
     return corners.min(axis=1), corners.max(axis=1)
 
 
@@ -286,10 +287,10 @@ def build_terrain(spec: WorldSpec, capacity: Capacity = Capacity()) -> Terrain:
         for o, t, keep in mixed:
             rc = t.cell_rc[keep]
             xy = np.concatenate([xy, np.stack([o.x + rc[:, 1], o.y + (o.grid.shape[0] - 1 - rc[:, 0])], axis=1)])
-        corners = pos[cell_points]
         points.append(pos)
-        lo.append(corners.min(axis=1))
-        hi.append(corners.max(axis=1))
+        box_lo, box_hi = _cell_boxes(cell_points, pos)
+        lo.append(box_lo)
+        hi.append(box_hi)
         occ.append(xy)
         dynamics = [o for o in layout if not o.is_static]
         dyn.append(np.concatenate([compile_object(o.grid, o.connections).positions(o.x, o.y) for o in dynamics])
@@ -357,7 +358,7 @@ def _object_trees(spec: WorldSpec, capacity: Capacity, moving: list[MovingObject
             key = (o.name, placed_o.x, placed_o.y)
             if key not in built:
                 topo = compile_object(placed_o.grid, placed_o.connections)
-                lo, hi = _cell_boxes(topo, topo.positions(placed_o.x, placed_o.y))
+                lo, hi = _cell_boxes(topo.cell_points, topo.positions(placed_o.x, placed_o.y))
                 built[key] = (topo, build_tree(topo.cell_rc, topo.cell_side_surface, lo, hi), lo, hi)
             trees[o.name] = built[key]
         per_layout.append(trees)
@@ -506,7 +507,7 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
 
     # the robot's box tree, from its start positions (ties between equal areas depend on their bits)
     nr = robot_nodes(capacity)
-    r_lo, r_hi = _cell_boxes(robot, robot_init[: robot.n_points])
+    r_lo, r_hi = _cell_boxes(robot.cell_points, robot_init[: robot.n_points])
     r_tree = build_tree(robot.cell_rc, robot.cell_side_surface, r_lo, r_hi)
     r_depth, r_anc, r_bits = _tree_paths(r_tree, robot.n_cells, 0, nr)
     cell_depth = np.full(cr, -1, np.int32)

@@ -74,8 +74,29 @@ def load_world(name_or_path: str) -> tuple[tuple[int, int], list[PlacedObject]]:
                 a, b = local(int(i)), local(int(j))
                 if a != b:
                     conns.add((min(a, b), max(a, b)))
+        if _components(grid, conns) != 1:
+            raise ValueError(f"world {path}: object {name!r} is not connected through its neighbors "
+                             f"(EvoGym refuses such an object: 'object must be connected')")
         objects.append(PlacedObject(name, grid, frozenset(conns), x0, y0))
     return (width, height), objects
+
+
+def _components(grid: np.ndarray, connections) -> int:
+    """The number of connected components of an object's cells under its connections, as EvoGym's
+    `ObjectCreator::get_connected_components` floods them."""
+    cells = [int(i) for i in np.flatnonzero(grid.reshape(-1) != EMPTY)]
+    root = {i: i for i in cells}
+
+    def find(i):
+        while root[i] != i:
+            root[i] = root[root[i]]
+            i = root[i]
+        return i
+
+    for a, b in connections:
+        if a in root and b in root:
+            root[find(a)] = find(b)
+    return len({find(i) for i in cells})
 
 
 def load_object(name: str) -> PlacedObject:
