@@ -109,13 +109,24 @@ def compact(mask: jnp.ndarray, size: int, start=0):
     by comparing it with every word's running count costs slots x words: fine for a contact chunk, but
     `contact_demand`'s single chunk compacts ~11,600 corner tests into as many slots (~4 M comparisons
     per env), so from SEARCH_FROM comparisons on the word is found by a binary search (`searchsorted`):
-    the same indices, 30x faster there (105 -> 3.5 ms for 8 envs)."""
-    n = mask.shape[0]
-    n_words = -(-n // 32)
-    bits = jnp.pad(mask, (0, n_words * 32 - n)).reshape(n_words, 32).astype(jnp.uint32)
+    the same indices, 30x faster there (105 -> 3.5 ms for 8 envs). `packed_mask` and `take_ranks` are
+    the two halves, for a caller that takes several windows of one mask."""
+    return take_ranks(packed_mask(mask), size, start)
+
+
+def packed_mask(mask: jnp.ndarray) -> tuple:
+    """A 1-D mask as `compact` reads it: (its 32-bit words, their popcounts, their running popcounts)."""
+    n_words = -(-mask.shape[0] // 32)
+    bits = jnp.pad(mask, (0, n_words * 32 - mask.shape[0])).reshape(n_words, 32).astype(jnp.uint32)
     words = jnp.sum(bits << jnp.arange(32, dtype=jnp.uint32), axis=1, dtype=jnp.uint32)  # bits are disjoint
     counts = jax.lax.population_count(words).astype(jnp.int32)
-    through = jnp.cumsum(counts)  # True entries up to and including each word
+    return words, counts, jnp.cumsum(counts, dtype=jnp.int32)  # True entries up to and including each word
+
+
+def take_ranks(packed: tuple, size: int, start=0):
+    """`compact` of a mask already packed by `packed_mask`."""
+    words, counts, through = packed
+    n_words = words.shape[0]
     total = through[-1]
     slot = start + jnp.arange(size, dtype=jnp.int32)
     if size * n_words < SEARCH_FROM:
@@ -360,7 +371,7 @@ def walk_keys(a, b, tables) -> tuple:
             shift = (KEY_BITS - 1) - pos % KEY_BITS
             return jnp.sum(jnp.where(here, bit << shift, 0), axis=1)
         words.append(packed(pos_a, va, bits[a]) + packed(pos_b, vb, bits[b]))
-    return (rank[a] * RANK_BASE + rank[b],) + tuple(words)
+    return tuple(k.astype(jnp.int32) for k in (rank[a] * RANK_BASE + rank[b], *words))
 
 
 def _key_after(keys: tuple, threshold: tuple) -> jnp.ndarray:
@@ -391,7 +402,7 @@ def _visits(sel, c, sid, *, n_dd: int, win: int):
     second = jnp.where(is_dd, ju[k_dd], sid.reshape(-1)[k_ds] + cd)
     rank = c["keys"]["rank"]
     swap = rev | (rank[second] < rank[first])
-    return jnp.where(swap, second, first), jnp.where(swap, first, second)
+    return (jnp.where(swap, second, first).astype(jnp.int32), jnp.where(swap, first, second).astype(jnp.int32))
 
 
 def _candidates(c, dd_mask, ds_mask, sid):
@@ -406,19 +417,21 @@ def _candidates(c, dd_mask, ds_mask, sid):
 
 
 def _ordered_contact(c, dd_mask, ds_mask, sid, fd_vel, capacity: Capacity):
-    """Every leaf visit's forces, added in EvoGym's walk order (`walk_keys`), in chunks.
+    """Every leaf visit's forces, added in EvoGym's walk order (`walk_keys`), in passes.
 
-    Each chunk takes the next `capacity.pairs / 2` visits in key order: it streams over the
-    candidates in blocks of that size (index order), keeps the smallest keys above the last chunk's
-    and resolves them, their hits `capacity.contacts` at a time. So no buffer can overflow and the
-    chunk sizes set only the speed: the visits and their order do not depend on them. A substep of n
-    visits streams about (n / chunk)^2 blocks: one on Walker-v0's bodies, tens on the large scenes
-    (Traverser-v0 about 130 visits at rest, 81 blocks; DEVELOPERS.md, "Parity")."""
+    Each pass selects the next `capacity.sorted_visits` visits in key order: it streams over the candidates
+    in blocks of `capacity.pairs / 2` (index order), merging each block into a sorted buffer of the
+    smallest keys above the last pass's. The narrow phase then resolves the buffer `pairs / 2` visits
+    at a time, their hits `capacity.contacts` at a time. So no buffer can overflow and the sizes set
+    only the speed: the visits and their order do not depend on them. A substep of n visits streams
+    about (n / block) * ceil(n / buffer) blocks: one on Walker-v0's bodies, about 6-16 on the large
+    scenes (BridgeWalker-v0 about 90 visits at rest, which took 36 with a one-chunk buffer;
+    DEVELOPERS.md, "Parity")."""
     n_dd = dd_mask.shape[0]
     win = capacity.window
-    cand = _candidates(c, dd_mask, ds_mask, sid)
-    n_total = jnp.sum(cand.astype(jnp.int32))
-    h = capacity.pairs // 2
+    packed = packed_mask(_candidates(c, dd_mask, ds_mask, sid))  # once: each block takes a window of it
+    n_total = packed[2][-1].astype(jnp.int32)
+    h, kb = capacity.pairs // 2, capacity.sorted_visits(c["lo"].shape[0])
     n_keys = 1 + -(-2 * c["keys"]["anc"].shape[1] // KEY_BITS)
     top = jnp.iinfo(jnp.int32).max
     args = (c["cell_corners"], c["all_cells"], c["all_sides"], fd_vel)
@@ -426,7 +439,7 @@ def _ordered_contact(c, dd_mask, ds_mask, sid, fd_vel, capacity: Capacity):
     def next_visits(threshold):
         def block(carry):
             keys, a, b, valid, i = carry
-            sel, _ = compact(cand, h, i * h)
+            sel, _ = take_ranks(packed, h, i * h)
             fresh = i * h + jnp.arange(h) < n_total
             na, nb = _visits(sel, c, sid, n_dd=n_dd, win=win)
             nkeys = walk_keys(na, nb, c["keys"])
@@ -436,24 +449,31 @@ def _ordered_contact(c, dd_mask, ds_mask, sid, fd_vel, capacity: Capacity):
                                   + tuple(jnp.concatenate([k, nk]) for k, nk in zip(keys, nkeys))
                                   + (jnp.concatenate([a, na]), jnp.concatenate([b, nb])),
                                   num_keys=1 + n_keys)
-            out = tuple(m[:h] for m in merged)
+            out = tuple(m[:kb] for m in merged)
             return out[1:1 + n_keys], out[1 + n_keys], out[2 + n_keys], out[0] == 0, i + 1
 
-        empty = (tuple(jnp.full(h, top, jnp.int32) + batched for _ in range(n_keys)), jnp.zeros(h, jnp.int32) + batched,
-                 jnp.zeros(h, jnp.int32) + batched, jnp.zeros(h, bool) | (batched > 0), batched)
+        empty = (tuple(jnp.full(kb, top, jnp.int32) + batched for _ in range(n_keys)),
+                 jnp.zeros(kb, jnp.int32) + batched, jnp.zeros(kb, jnp.int32) + batched,
+                 jnp.zeros(kb, bool) | (batched > 0), batched)
         return jax.lax.while_loop(lambda carry: carry[4] * h < n_total, block, empty)[:4]
 
-    def chunk(carry):
+    def one_pass(carry):
         acc, threshold, done, _ = carry
         keys, a, b, valid = next_visits(threshold)
+        n_valid = jnp.sum(valid, dtype=jnp.int32)
 
-        def hits(hc):
-            acc, hit_from, _ = hc
-            acc, n_hits = _narrow_phase_jit(a, b, valid, *args, acc, hit_from, contacts=capacity.contacts)
-            return acc, hit_from + capacity.contacts, hit_from + capacity.contacts < n_hits
+        def chunk(cc):
+            acc, j = cc
+            ca, cb, cv = (jax.lax.dynamic_slice_in_dim(x, j * h, h) for x in (a, b, valid))
 
-        acc = jax.lax.while_loop(lambda hc: hc[2], hits, (acc, batched, n_total > 0))[0]
-        n_valid = jnp.sum(valid.astype(jnp.int32))
+            def hits(hc):
+                acc, hit_from, _ = hc
+                acc, n_hits = _narrow_phase_jit(ca, cb, cv, *args, acc, hit_from, contacts=capacity.contacts)
+                return acc, hit_from + capacity.contacts, hit_from + capacity.contacts < n_hits
+
+            return jax.lax.while_loop(lambda hc: hc[2], hits, (acc, batched, n_total > 0))[0], j + 1
+
+        acc = jax.lax.while_loop(lambda cc: cc[1] * h < n_valid, chunk, (acc, batched))[0]
         last = jnp.maximum(n_valid - 1, 0)
         return acc, tuple(k[last] for k in keys), done + n_valid, n_valid > 0
 
@@ -462,9 +482,9 @@ def _ordered_contact(c, dd_mask, ds_mask, sid, fd_vel, capacity: Capacity):
     batched = 0 * n_total
     init = (jnp.zeros_like(fd_vel), tuple(jnp.full((), -1, jnp.int32) + batched for _ in range(n_keys)),
             batched, n_total >= 0)
-    # keys are unique (two visits' paths differ where they part), so every chunk takes a visit while
-    # some are left; the last flag also ends the loop on a chunk without one (non-finite areas)
-    return jax.lax.while_loop(lambda carry: (carry[2] < n_total) & carry[3], chunk, init)[0]
+    # keys are unique (two visits' paths differ where they part), so every pass takes a visit while
+    # some are left; the last flag also ends the loop on a pass without one (non-finite areas)
+    return jax.lax.while_loop(lambda carry: (carry[2] < n_total) & carry[3], one_pass, init)[0]
 
 
 def _contact_inputs(pos: jnp.ndarray, body: SimBody, terrain: Terrain, layout) -> dict:

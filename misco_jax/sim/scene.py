@@ -24,7 +24,8 @@ class Capacity:
     Contact keeps the cell pairs in which a corner of one cell lies in the other's box
     (`physics.reach`), then resolves them in EvoGym's tree-walk order, in chunks of `pairs / 2`
     leaf visits (each in both directions) and `contacts` corner hits, until every visit and hit is
-    done (a batch runs as many chunks as its busiest env needs). No buffer can overflow; the chunk
+    done (a batch runs as many chunks as its busiest env needs); each selection pass sorts the next
+    `visits` of them (None: `sorted_visits` picks one or eight chunks from the scene's size). No buffer can overflow; the chunk
     sizes set only the speed, never the results (the same bits whatever the sizes). `window` is the side, in voxels, of the terrain lookup
     window around each moving cell: it holds any cell box spanning up to `window - 2` voxel boundaries,
     which every box under 0.1 * (window - 2) wide does; the clamps hold a cell to about 0.18
@@ -36,17 +37,33 @@ class Capacity:
     pairs: int = 32
     contacts: int = 16
     window: int = 4
+    visits: int | None = None  # None: `sorted_visits` picks from the scene
 
     def __post_init__(self):
-        for f in ("height", "width", "pairs", "contacts", "window"):
+        sizes = ("height", "width", "pairs", "contacts", "window") + (("visits",) if self.visits is not None else ())
+        for f in sizes:
             v = getattr(self, f)
             if not isinstance(v, (int, np.integer)) or v <= 0:
                 raise ValueError(f"Capacity.{f} must be a positive integer, got {v!r}")
         if self.pairs % 2:
             raise ValueError(f"Capacity.pairs must be even (each leaf visit runs in both directions), "
                              f"got {self.pairs}")
+        if self.visits is not None and self.visits % (self.pairs // 2):
+            raise ValueError(f"Capacity.visits must be a multiple of pairs / 2 = {self.pairs // 2} (the "
+                             f"sorted buffer is resolved pairs / 2 visits at a time), got {self.visits}")
         if self.window < 4:
             raise ValueError("Capacity.window must be at least 4 voxels (a clamped cell spans up to 0.18)")
+
+    def sorted_visits(self, moving_cells: int) -> int:
+        """The contact's sorted buffer, in leaf visits (`physics._ordered_contact`): `visits` where set,
+        else one chunk (`pairs / 2`) for scenes of up to 64 moving cells and 8 chunks above. Every
+        selection pass streams over all candidates and a pass fills the buffer, so the large scenes
+        (Traverser-v0, BridgeWalker-v0, CaveCrawler-v0, Climber-v1: 150-196 moving object cells,
+        about 100 visits a substep) need fewer passes with a large one, while the sort of a large
+        buffer slows the small scenes, whose few visits fit one chunk (DEVELOPERS.md, "Parity")."""
+        if self.visits is not None:
+            return self.visits
+        return (self.pairs // 2) * (8 if moving_cells > 64 else 1)
 
     @property
     def cells(self) -> int:
