@@ -48,7 +48,7 @@ def evogym_positions(case: str, steps: int) -> tuple[np.ndarray, list, np.ndarra
         if terminated:
             break
     names = ["robot"] + sorted(n for n in u.world.objects if n != "robot")  # EvoGym's order
-    extra = {}
+    extra = {}  # what EvoGym drew at reset (from Python's random), for the replay
     if task == "Catcher-v0":
         extra["package_offset"] = np.array([u.offsetx, u.offsety])
     if task == "BidirectionalWalker-v0":

@@ -25,10 +25,11 @@ class Capacity:
     (`physics.reach`), then resolves them in EvoGym's tree-walk order, in chunks of `pairs / 2`
     leaf visits (each in both directions) and `contacts` corner hits, until every visit and hit is
     done (a batch runs as many chunks as its busiest env needs); each selection pass sorts the next
-    `visits` of them (None: `sorted_visits` picks one or eight chunks from the scene's size). No buffer can overflow; the chunk
-    sizes set only the speed, never the results (the same bits whatever the sizes). `window` is the side, in voxels, of the terrain lookup
-    window around each moving cell: it holds any cell box spanning up to `window - 2` voxel boundaries,
-    which every box under 0.1 * (window - 2) wide does; the clamps hold a cell to about 0.18
+    `visits` of them (None: `sorted_visits` picks one or eight chunks from the scene's size). No
+    buffer can overflow; the sizes set only the speed, never the results (the same bits whatever the
+    sizes). `window` is the side, in voxels, of the terrain lookup window around each moving cell:
+    it holds any cell box spanning up to `window - 2` voxel boundaries, which every box under
+    0.1 * (window - 2) wide does; the clamps hold a cell to about 0.18
     (benchmarks/contact_hunt.py records the widest span: 2 in 1.7 million substeps). Only past that
     does `info["contact_overflow"]` rise."""
 

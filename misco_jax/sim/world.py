@@ -9,6 +9,7 @@ from importlib import resources
 import numpy as np
 
 from misco_jax.bodies import EMPTY, FIXED, has_actuator
+from misco_jax.sim.body import _find
 
 WORLD_FILES = ("Walker-v0", "Climber-v0", "DownStepper-v0", "Carrier-v0", "Pusher-v0", "PlatformJumper-v0",
                "Flipper-v0", "Jumper-v0", "Balancer-v0", "Balancer-v1", "UpStepper-v0", "ObstacleTraverser-v0",
@@ -84,19 +85,15 @@ def load_world(name_or_path: str) -> tuple[tuple[int, int], list[PlacedObject]]:
 def _components(grid: np.ndarray, connections) -> int:
     """The number of connected components of an object's cells under its connections, as EvoGym's
     `ObjectCreator::get_connected_components` floods them."""
-    cells = [int(i) for i in np.flatnonzero(grid.reshape(-1) != EMPTY)]
-    root = {i: i for i in cells}
-
-    def find(i):
-        while root[i] != i:
-            root[i] = root[root[i]]
-            i = root[i]
-        return i
+    flat = grid.reshape(-1) != EMPTY
+    parent = list(range(flat.size))
+    def cell(i):  # a neighbour index outside the object's box joins nothing
+        return 0 <= i < flat.size and flat[i]
 
     for a, b in connections:
-        if a in root and b in root:
-            root[find(a)] = find(b)
-    return len({find(i) for i in cells})
+        if cell(a) and cell(b):
+            parent[_find(parent, a)] = _find(parent, b)
+    return len({_find(parent, int(i)) for i in np.flatnonzero(flat)})
 
 
 def load_object(name: str) -> PlacedObject:
