@@ -1,17 +1,7 @@
 """Population PPO as one pure function (`make_train`): jit, vmap over seeds, the host loop's results."""
-import jax
-import jax.numpy as jnp
-import numpy as np
-import pytest
+import os
 
-import misco_jax
-from misco_jax.rl.config import PPOConfig
-from misco_jax.rl.ppo import make_train
-
-WALKER_BODY = [[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]]
-BODIES = [WALKER_BODY, [[3, 3, 3], [3, 0, 3]]]
-# MISCO's PPO settings (PPOConfig's defaults), 5 updates, evaluations at updates 0, 2 and 4
-MISCO5 = PPOConfig(num_updates=5, eval_interval=2, block_updates=2)
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Equivalent programs round float32 differently: XLA-CPU vectorises a population of 2 unlike one of
 # 3 or more, and training amplifies the last bits. Measured on Walker-v0 with these settings
 # (DEVELOPERS.md, "Population PPO as one pure function"): after 1 update the parameters of the same
@@ -20,44 +10,70 @@ MISCO5 = PPOConfig(num_updates=5, eval_interval=2, block_updates=2)
 # these bodies and seeds). Another member's seed moves them by 0.9-1.1.
 SPREAD_AFTER_5 = 0.04
 
+SEEDS_SCRIPT = r"""
+import os
+import sys
+import jax, jax.numpy as jnp, numpy as np
+import misco_jax
+from misco_jax.rl.config import PPOConfig
+from misco_jax.rl.ppo import make_train
 
-def _params_diff(a, b):
-    return max(float(np.max(np.abs(np.asarray(x, np.float64) - np.asarray(y, np.float64))))
-               for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+if os.environ.get("MISCO_JAX_CACHE"):  # the suite's persistent cache
+    misco_jax.configure(compilation_cache=os.environ["MISCO_JAX_CACHE"])
+assert not jax.config.jax_enable_x64
+spread = float(sys.argv[1])
+walker = misco_jax.make("Walker-v0")
+bodies = [[[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]], [[3, 3, 3], [3, 0, 3]]]
+params = walker.make_batch_params(bodies)
+seeds = jnp.stack([jax.random.PRNGKey(1), jax.random.PRNGKey(2)])
+# MISCO's PPO settings (PPOConfig's defaults), 5 updates, evaluations at updates 0, 2 and 4
+fn = make_train(walker, PPOConfig(num_updates=5, eval_interval=2, block_updates=2))
+together = jax.jit(jax.vmap(fn, in_axes=(0, None)))(seeds, params)
+single = jax.jit(fn)
+apart = [single(seeds[s], params) for s in range(2)]
+
+def diff(x, y):
+    return max(float(np.max(np.abs(np.asarray(u, np.float64) - np.asarray(v, np.float64))))
+               for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
+
+def first_update(out):  # what the first update computed, before training amplifies rounding
+    return np.stack([np.asarray(out[k])[..., 0] for k in ("policy_loss", "value_loss", "entropy")])
+
+for s in range(2):
+    mine = jax.tree.map(lambda x: x[s], together)
+    np.testing.assert_allclose(first_update(mine), first_update(apart[s]), rtol=1e-5, atol=1e-6)
+    worst = diff(mine["controllers"].params, apart[s]["controllers"].params)
+    print("spread", worst)
+    assert worst <= 2.5 * spread, worst
+    np.testing.assert_array_equal(np.asarray(mine["eval_updates"]), [0, 2, 4])
+    assert np.all(np.isfinite(np.asarray(mine["fitness"])))
+# negative control: a member compared with the other seed's result fails both checks
+other = jax.tree.map(lambda x: x[0], together)
+assert diff(other["controllers"].params, apart[1]["controllers"].params) > 5 * spread
+assert not np.allclose(first_update(other), first_update(apart[1]), rtol=1e-5, atol=1e-6)
+learner = apart[0]["learner"]
+assert learner.env_state.sim.pos.dtype == jnp.float64
+assert learner.obs_rms.mean.dtype == jnp.float64 and learner.ret_rms.var.dtype == jnp.float64
+assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(learner.params))
+print("OK")
+"""
 
 
-@pytest.fixture(scope="module")
-def walker():
-    return misco_jax.make("Walker-v0")
+def _script(source, *args, env):
+    import subprocess
+    import sys
+    proc = subprocess.run([sys.executable, "-X", "faulthandler", "-c", source, *map(str, args)], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("OK"), proc.stdout[-2000:] + proc.stderr[-6000:]
 
 
-def test_vmap_over_seeds_equals_separate_calls_with_x64_off(walker, x64_off):
+def test_vmap_over_seeds_equals_separate_calls_with_x64_off(cli_env):
     """jit(vmap(train)) over 2 seeds against two separate jitted calls, MISCO's settings, 5 updates, in
-    JAX's default configuration (x64 off): the simulator's state and the normalisers stay float64."""
-    assert not jax.config.jax_enable_x64
-    params = walker.make_batch_params(BODIES)
-    seeds = jnp.stack([jax.random.PRNGKey(1), jax.random.PRNGKey(2)])
-    fn = make_train(walker, MISCO5)
-    together = jax.jit(jax.vmap(fn, in_axes=(0, None)))(seeds, params)
-    single = jax.jit(fn)
-    apart = [single(seeds[s], params) for s in range(2)]
-    def first_update(out):  # what the first update computed, before training amplifies rounding
-        return np.stack([np.asarray(out[k])[..., 0] for k in ("policy_loss", "value_loss", "entropy")])
-
-    for s in range(2):
-        mine = jax.tree.map(lambda x: x[s], together)
-        np.testing.assert_allclose(first_update(mine), first_update(apart[s]), rtol=1e-5, atol=1e-6)
-        assert _params_diff(mine["controllers"].params, apart[s]["controllers"].params) <= 2.5 * SPREAD_AFTER_5
-        np.testing.assert_array_equal(np.asarray(mine["eval_updates"]), [0, 2, 4])
-        assert np.all(np.isfinite(np.asarray(mine["fitness"])))
-    # negative control: a member compared with the other seed's result fails both checks
-    other = jax.tree.map(lambda x: x[0], together)
-    assert _params_diff(other["controllers"].params, apart[1]["controllers"].params) > 5 * SPREAD_AFTER_5
-    assert not np.allclose(first_update(other), first_update(apart[1]), rtol=1e-5, atol=1e-6)
-    learner = apart[0]["learner"]
-    assert learner.env_state.sim.pos.dtype == jnp.float64
-    assert learner.obs_rms.mean.dtype == jnp.float64 and learner.ret_rms.var.dtype == jnp.float64
-    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(learner.params))
+    JAX's default configuration (x64 off) in a fresh process, as a user has it: the simulator's state
+    and the normalisers stay float64. (Run in the suite's long-lived worker, this test's worker died
+    twice, once segfaulting inside XLA's `serialize()` of this program for the persistent cache:
+    DEVELOPERS.md, "CI and a crashed worker".)"""
+    _script(SEEDS_SCRIPT, SPREAD_AFTER_5, env=cli_env)
 
 
 MESH_SCRIPT = r"""
@@ -122,12 +138,6 @@ MESH_SPREAD = 3.3e-3
 def test_population_split_over_two_host_devices(cli_env):
     """make_train(mesh=...) over 2 host devices, with x64 off in a fresh process, against the host loop on
     one device (within the spread) and on the same mesh (bit for bit, with progress after each block)."""
-    import os
-    import subprocess
-    import sys
     env = dict(cli_env)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    proc = subprocess.run([sys.executable, "-c", MESH_SCRIPT, str(MESH_SPREAD)], cwd=root, env=env,
-                          capture_output=True, text=True, timeout=900)
-    assert proc.returncode == 0 and proc.stdout.strip().endswith("OK"), proc.stdout[-2000:] + proc.stderr[-3000:]
+    _script(MESH_SCRIPT, MESH_SPREAD, env=env)

@@ -173,9 +173,6 @@ REFERENCE = os.environ.get("MISCO_PARITY_DIR", os.path.join(os.path.dirname(__fi
                                                             "reference"))
 FULL = sorted(glob.glob(os.path.join(REFERENCE, "evogym-trajectories*", "*.npz")))
 STRICT_MEDIANS = {"pos_short": 1e-6, "obs_short": 1e-5, "obj_short": 1e-5, "reward": 1e-4}
-# measured misses (README, "Parity"): long resting-contact episodes whose last-bit differences (the order
-# of EvoGym's bounding-box tree walk over cell pairs, not reproduced) grow after hundreds of steps
-KNOWN = {("ObstacleTraverser-v1", "reward"), ("Carrier-v1", "reward")}
 
 
 def _full_tasks():
@@ -193,7 +190,4 @@ def test_full_replay_meets_the_strict_medians(task):
         vals = [r[key] for r in rows if key in r]
         if vals and np.median(vals) > limit:
             missed.append((key, float(np.median(vals))))
-    known = [m for m in missed if (task, m[0]) in KNOWN]
-    assert [m for m in missed if (task, m[0]) not in KNOWN] == [], missed
-    if known:
-        pytest.xfail(f"measured miss: {known}")
+    assert missed == [], missed
