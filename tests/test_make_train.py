@@ -1,5 +1,7 @@
 """Population PPO as one pure function (`make_train`): jit, vmap over seeds, the host loop's results."""
 import os
+import subprocess
+import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Equivalent programs round float32 differently: XLA-CPU vectorises a population of 2 unlike one of
@@ -10,20 +12,30 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # these bodies and seeds). Another member's seed moves them by 0.9-1.1.
 SPREAD_AFTER_5 = 0.04
 
-SEEDS_SCRIPT = r"""
+# What both child scripts share: a fresh process in JAX's defaults (x64 off), the suite's persistent
+# cache, the spread from argv, and the largest parameter difference between two pytrees.
+PREAMBLE = r"""
 import os
 import sys
 import jax, jax.numpy as jnp, numpy as np
 import misco_jax
 from misco_jax.rl.config import PPOConfig
-from misco_jax.rl.ppo import make_train
+from misco_jax.rl.ppo import make_train, train
 
 if os.environ.get("MISCO_JAX_CACHE"):  # the suite's persistent cache
     misco_jax.configure(compilation_cache=os.environ["MISCO_JAX_CACHE"])
 assert not jax.config.jax_enable_x64
 spread = float(sys.argv[1])
+WALKER_BODY = [[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]]
+
+def diff(x, y):
+    return max(float(np.max(np.abs(np.asarray(u, np.float64) - np.asarray(v, np.float64))))
+               for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
+"""
+
+SEEDS_SCRIPT = r"""
 walker = misco_jax.make("Walker-v0")
-bodies = [[[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]], [[3, 3, 3], [3, 0, 3]]]
+bodies = [WALKER_BODY, [[3, 3, 3], [3, 0, 3]]]
 params = walker.make_batch_params(bodies)
 seeds = jnp.stack([jax.random.PRNGKey(1), jax.random.PRNGKey(2)])
 # MISCO's PPO settings (PPOConfig's defaults), 5 updates, evaluations at updates 0, 2 and 4
@@ -31,10 +43,6 @@ fn = make_train(walker, PPOConfig(num_updates=5, eval_interval=2, block_updates=
 together = jax.jit(jax.vmap(fn, in_axes=(0, None)))(seeds, params)
 single = jax.jit(fn)
 apart = [single(seeds[s], params) for s in range(2)]
-
-def diff(x, y):
-    return max(float(np.max(np.abs(np.asarray(u, np.float64) - np.asarray(v, np.float64))))
-               for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
 
 def first_update(out):  # what the first update computed, before training amplifies rounding
     return np.stack([np.asarray(out[k])[..., 0] for k in ("policy_loss", "value_loss", "entropy")])
@@ -60,10 +68,9 @@ print("OK")
 
 
 def _script(source, *args, env):
-    import subprocess
-    import sys
-    proc = subprocess.run([sys.executable, "-X", "faulthandler", "-c", source, *map(str, args)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=900)
+    """Runs PREAMBLE + source in a fresh interpreter; it must exit 0 and print OK last."""
+    proc = subprocess.run([sys.executable, "-X", "faulthandler", "-c", PREAMBLE + source, *map(str, args)],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert proc.returncode == 0 and proc.stdout.strip().endswith("OK"), proc.stdout[-2000:] + proc.stderr[-6000:]
 
 
@@ -77,20 +84,10 @@ def test_vmap_over_seeds_equals_separate_calls_with_x64_off(cli_env):
 
 
 MESH_SCRIPT = r"""
-import os
-import sys
-import jax, jax.numpy as jnp, numpy as np
-import misco_jax
-from misco_jax.rl.config import PPOConfig
-from misco_jax.rl.ppo import make_train, train
 from misco_jax.sharding import body_mesh
 
-if os.environ.get("MISCO_JAX_CACHE"):  # the suite's persistent cache
-    misco_jax.configure(compilation_cache=os.environ["MISCO_JAX_CACHE"])
-assert len(jax.devices()) == 2 and not jax.config.jax_enable_x64
-spread = float(sys.argv[1])
-bodies = [[[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]],
-          [[3, 3, 3], [3, 0, 3]], [[3, 4, 3], [3, 0, 3], [3, 0, 3]]]
+assert len(jax.devices()) == 2
+bodies = [WALKER_BODY, [[3, 3, 3], [3, 0, 3]], [[3, 4, 3], [3, 0, 3], [3, 0, 3]]]
 env = misco_jax.make("Walker-v0")
 params = env.make_batch_params(bodies)
 config = PPOConfig(num_envs=2, num_steps=32, num_minibatches=2, update_epochs=2, num_updates=5, eval_interval=2,
@@ -104,10 +101,6 @@ b_controllers, _, b = train(keys, env, params, config)  # the host loop, the sam
 assert a["fitness"].shape == (3,) and calls == [(0, 1), (1, 2), (2, 2)], (a["fitness"].shape, calls)
 assert a["learner"].env_state.sim.pos.dtype == jnp.float64 and a["learner"].obs_rms.mean.dtype == jnp.float64
 assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(a["learner"].params))
-
-def diff(x, y):
-    return max(float(np.max(np.abs(np.asarray(u, np.float64) - np.asarray(v, np.float64))))
-               for u, v in zip(jax.tree.leaves(x), jax.tree.leaves(y)))
 
 member = lambda params, m: jax.tree.map(lambda x: x[m], params)
 first = lambda out: np.stack([np.asarray(out[k])[:, 0] for k in ("policy_loss", "value_loss", "entropy")])
