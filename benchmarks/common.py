@@ -5,6 +5,7 @@ import json
 import os
 import platform
 import socket
+import subprocess
 import tempfile
 import time
 
@@ -30,6 +31,19 @@ def machine_name() -> str:
     except OSError:
         pass
     return f"{model}, {os.cpu_count()} cores"
+
+
+def commit() -> str:
+    """The checked-out commit (with '+dirty' when the tree has uncommitted changes), or 'unknown'."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    try:
+        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True).stdout.strip()
+        return rev + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
 
 
 def write_result(name: str, row: dict, key: tuple) -> str:

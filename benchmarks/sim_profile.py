@@ -77,7 +77,7 @@ def main(argv=None):
         for k, v in patch.items():
             setattr(physics, k, v)
         try:
-            _, measure = prepare_misco(a.task, a.batch, "float64", bodies, a.steps, 0)
+            _, measure = prepare_misco(a.task, a.batch, "float64", bodies, a.steps, 0, physics="exact")
             rows[name] = statistics.median(n / t for t, n in (measure() for _ in range(a.repeats)))
         finally:
             for k, v in saved.items():

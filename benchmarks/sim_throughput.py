@@ -46,7 +46,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from benchmarks.common import machine_name, write_result  # noqa: E402
+from benchmarks.common import commit, machine_name, write_result  # noqa: E402
 from misco_jax.sharding import shard_batch, split_over_devices  # noqa: E402
 
 SWEEP_BATCHES = (1, 25, 100, 400, 1000, 4096)
@@ -86,11 +86,11 @@ def default_per_call(batch: int) -> int:
 
 
 def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int | None, seed: int,
-                  devices: int = 1, per_call: int | None = None):
+                  devices: int = 1, per_call: int | None = None, physics: str = "fast"):
     """Compile the batched rollout, split over `devices` host devices; returns (compile seconds, a
     function timing one measurement: (seconds, env steps)). `per_call` env steps per compiled call
     (default: `default_per_call`)."""
-    env = misco_jax.make(task, precision=precision)
+    env = misco_jax.make(task, precision=precision, physics=physics)
     body_list = [bodies[i % len(bodies)] for i in range(batch)]
     params = env.make_batch_params(body_list)
     keys = jax.random.split(jax.random.PRNGKey(seed), batch)
@@ -125,9 +125,10 @@ def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int | No
     return compile_s, measure
 
 
-def _process_main(conn, task, batch, precision, bodies, steps, seed, per_call):
+def _process_main(conn, task, batch, precision, bodies, steps, seed, per_call, physics):
     """One process of a --processes run: compile, then time a measurement whenever the parent asks."""
-    compile_s, measure = prepare_misco(task, batch, precision, bodies, steps, seed, per_call=per_call)
+    compile_s, measure = prepare_misco(task, batch, precision, bodies, steps, seed, per_call=per_call,
+                                       physics=physics)
     conn.send(compile_s)
     while True:
         msg = conn.recv()
@@ -137,7 +138,7 @@ def _process_main(conn, task, batch, precision, bodies, steps, seed, per_call):
 
 
 def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int | None, seed: int,
-                      processes: int, per_call: int | None = None):
+                      processes: int, per_call: int | None = None, physics: str = "fast"):
     """The batch split over `processes` spawned processes; returns (compile s, measure -> (seconds, steps)).
 
     Each process gets its own seed offset, so the processes do not replay identical random actions."""
@@ -148,7 +149,7 @@ def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int 
     for i, share in enumerate(shares):
         parent, child = context.Pipe()
         proc = context.Process(target=_process_main,
-                               args=(child, task, share, precision, bodies, steps, seed + i, per_call),
+                               args=(child, task, share, precision, bodies, steps, seed + i, per_call, physics),
                                daemon=True)
         proc.start()
         pipes.append(parent)
@@ -206,6 +207,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--task", default="Walker-v0", help="task name, or 'all' for every task (misco_jax.TASKS)")
     ap.add_argument("--batch", type=int, nargs="+", default=[100])
     ap.add_argument("--precision", default="float64", choices=["float64", "float32"])
+    ap.add_argument("--physics", nargs="+", default=["fast"], choices=["fast", "exact"],
+                    help="simulator kernel(s) to time, each against EvoGym in the same run (default fast)")
     ap.add_argument("--bodies", default=None, help="JSON list of bodies, or a .json file holding one")
     ap.add_argument("--steps", type=int, default=None,
                     help="env steps timed per env and repeat, at least (default: one compiled call; --seconds "
@@ -259,13 +262,13 @@ def main(argv=None) -> dict:
     per_repeat = a.seconds / a.repeats
     for task in tasks:
         evogym = None if a.no_evogym else prepare_evogym(task, bodies[0], 500, a.seed)
-        for batch, precision in runs:
+        for (batch, precision), physics in ((r, p) for r in runs for p in a.physics):
             if a.processes == 1:
                 compile_s, measure = prepare_misco(task, batch, precision, bodies, a.steps, a.seed,
-                                                   a.devices, a.steps_per_call)
+                                                   a.devices, a.steps_per_call, physics)
             else:
                 compile_s, measure = prepare_processes(task, batch, precision, bodies, a.steps, a.seed,
-                                                       a.processes, a.steps_per_call)
+                                                       a.processes, a.steps_per_call, physics)
             ours, theirs, wall, counted = [], [], 0.0, 0
             for _ in range(a.repeats):  # alternate, so that load on the shared machine hits both alike
                 seconds, steps = measure(per_repeat)
@@ -275,7 +278,9 @@ def main(argv=None) -> dict:
                     theirs.append(evogym(per_repeat / 3))
             if hasattr(measure, "close"):
                 measure.close()
-            row = {"task": task, "batch": batch, "precision": precision, "device": jax.devices()[0].platform,
+            row = {"task": task, "batch": batch, "precision": precision, "physics": physics,
+                   "commit": commit(), "command": " ".join(["python", "benchmarks/sim_throughput.py"] + list(argv or sys.argv[1:])),
+                   "device": jax.devices()[0].platform,
                    "machine": machine_name(), "fma": fma, "devices": a.devices,
                    "processes": a.processes, "env_steps_per_s": statistics.median(ours),
                    "compile_s": compile_s, "timed_s": wall, "timed_env_steps": counted, "repeats": a.repeats,
@@ -286,13 +291,13 @@ def main(argv=None) -> dict:
                 row["evogym_env_steps_per_s_all"] = theirs
                 row["ratio"] = row["env_steps_per_s"] / row["evogym_env_steps_per_s"]
             rows.append(row)
-            print(f"{task:18s} batch {batch:6d} {precision} {a.devices} device(s) x{a.processes} process(es): {row['env_steps_per_s']:10.0f} env steps/s "
+            print(f"{task:18s} {physics:5s} batch {batch:6d} {precision} {a.devices} device(s) x{a.processes} process(es): {row['env_steps_per_s']:10.0f} env steps/s "
                   f"(compile {compile_s:.1f} s)"
                   + (f", EvoGym {row['evogym_env_steps_per_s']:.0f}/s, ratio {row['ratio']:.2f}" if theirs else ""),
                   file=sys.stderr, flush=True)
             if not a.no_record:
-                write_result("sim_throughput", row, key=("machine", "task", "batch", "precision", "device", "fma",
-                                                          "devices", "processes"))
+                write_result("sim_throughput", row, key=("machine", "task", "batch", "precision", "physics", "device",
+                                                          "fma", "devices", "processes"))
     out = rows[0] if len(rows) == 1 else {"rows": rows, **rows[-1]}
     if a.json:
         print(json.dumps(out))

@@ -13,11 +13,16 @@ from misco_jax.envs import observations as ob
 from misco_jax.envs.compat import box
 from misco_jax.envs.tasks import INSTABILITY_PENALTY, Snapshot, TaskSpec, catcher_layout, get_task
 from misco_jax.sim.numerics import mul, with_x64
-from misco_jax.sim.physics import SimState, env_substeps
+from misco_jax.sim import fast, physics
+from misco_jax.sim.physics import SimState
+from misco_jax.sim.lattice import LatticeTables, lattice_body, lattice_tables
 from misco_jax.sim.scene import Capacity, SimBody, Terrain, build_terrain, compile_body_arrays
 
 ACTION_LOW, ACTION_HIGH = 0.6, 1.6
 PRECISIONS = {"float64": jnp.float64, "float32": jnp.float32}
+# the two evaluations of one model (DEVELOPERS.md, "Two physics"): `exact` reproduces EvoGym 2.0.0's
+# float64 bits, `fast` computes the same equations, constants and contact pairs in any float order
+PHYSICS = ("exact", "fast")
 
 
 @struct.dataclass
@@ -44,6 +49,7 @@ class Env:
     Observations are padded to `obs_size`: [head, x of P points, y of P points, tail] with P the point
     capacity; `obs_mask(params)` marks the real entries, which in order are EvoGym's observation.
     Actions are padded to `action_size` (one slot per cell of the capacity box); `action_mask`.
+    `physics` picks the kernel: "fast" (the default) or "exact" (EvoGym's float64 bits, for parity).
 
     Every public method runs with JAX's 64-bit types on (`with_x64`), in either precision, so an env
     computes the same whether or not the caller enabled x64 (and indices and random draws do not
@@ -52,11 +58,14 @@ class Env:
     task_name: str = "Walker-v0"
     capacity: Capacity = Capacity()
     precision: str = "float64"
+    physics: str = "fast"
 
     def __post_init__(self):
         get_task(self.task_name)
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {self.precision!r}")
+        if self.physics not in PHYSICS:
+            raise ValueError(f"physics must be one of {sorted(PHYSICS)}, got {self.physics!r}")
 
     # ----------------------------------------------------------------- static description
     @property
@@ -91,6 +100,15 @@ class Env:
     def terrain(self) -> Terrain:
         return build_terrain(self.world, self.capacity)
 
+    @functools.cached_property
+    def lattice(self) -> LatticeTables:
+        """The fast physics' constant tables for this task and capacity."""
+        return lattice_tables(self.world, self.capacity)
+
+    def _body(self, body, start=None) -> SimBody:
+        arrays = compile_body_arrays(body, self.world, self.capacity, start)
+        return SimBody(**arrays, lattice=lattice_body(body, self.lattice, arrays))
+
     # ----------------------------------------------------------------- host-side construction
     def _cast(self, tree):
         def cast(x):
@@ -101,16 +119,14 @@ class Env:
     @with_x64
     def make_params(self, body, start=None) -> EnvParams:
         """Params for one body (validated; ValueError names the problem). `start` overrides (x, y)."""
-        arrays = compile_body_arrays(body, self.world, self.capacity, start)
-        return EnvParams(body=self._cast(SimBody(**arrays)), terrain=self._cast(self.terrain))
+        return EnvParams(body=self._cast(self._body(body, start)), terrain=self._cast(self.terrain))
 
     @with_x64
     def make_batch_params(self, bodies) -> EnvParams:
         """Params for a list of bodies: body fields get a leading batch axis, the terrain does not."""
-        arrays = [compile_body_arrays(b, self.world, self.capacity) for b in bodies]
-        if not arrays:
+        if not len(bodies):
             raise ValueError("make_batch_params needs at least one body")
-        stacked = SimBody(**{k: np.stack([a[k] for a in arrays]) for k in arrays[0]})
+        stacked = jax.tree.map(lambda *xs: np.stack(xs), *[self._body(b) for b in bodies])
         return EnvParams(body=self._cast(stacked), terrain=self._cast(self.terrain))
 
     @staticmethod
@@ -234,8 +250,12 @@ class Env:
         nonfinite = jnp.any(~jnp.isfinite(action) & params.body.actuator_mask)
         action = jnp.clip(jnp.where(jnp.isnan(action), 1.0, action), ACTION_LOW, ACTION_HIGH)
         pre = self._snapshot(state.sim, params, state.layout)
-        sim, aborted, overflow = env_substeps(state.sim, action, params.body, params.terrain, state.layout,
-                                              self.capacity)
+        if self.physics == "fast":
+            sim, aborted, overflow = fast.env_substeps(state.sim, action, params.body, params.terrain, state.layout,
+                                                       self.lattice, self.capacity)
+        else:
+            sim, aborted, overflow = physics.env_substeps(state.sim, action, params.body, params.terrain,
+                                                          state.layout, self.capacity)
         post = dataclasses.replace(self._snapshot(sim, params, state.layout), memo=state.memo)
         reward, terminated, memo = self.task.reward(pre, post, state.memo)
         reward = reward + jnp.where(aborted, INSTABILITY_PENALTY, 0.0)
@@ -264,10 +284,10 @@ class Env:
         return obs_out, state_out, reward, terminated, truncated, info
 
 
-def make(task: str, capacity: Capacity | None = None, precision: str = "float64") -> Env:
+def make(task: str, capacity: Capacity | None = None, precision: str = "float64", physics: str = "fast") -> Env:
     """An environment for an EvoGym task name (e.g. 'Walker-v0'); the capacity defaults to `Capacity()`
-    (a 5x5 body) for every task."""
-    return Env(task, capacity or Capacity(), precision)
+    (a 5x5 body) for every task, the physics to "fast" ("exact" for EvoGym's bits)."""
+    return Env(task, capacity or Capacity(), precision, physics)
 
 
 def layout_for_offset(env: Env, offset) -> int:

@@ -12,11 +12,11 @@ from misco_jax.sim.scene import Capacity, moving_objects
 
 CHUNK = 50  # env steps per compiled call; episodes of any length reuse the one program
 
-_PROGRAMS: dict = {}  # (task, capacity, precision) -> jitted chunk runner, so repeated replays reuse it
+_PROGRAMS: dict = {}  # (task, capacity, precision, physics) -> jitted chunk runner, so repeated replays reuse it
 
 
 def _chunk_runner(env: Env):
-    key = (env.task_name, env.capacity, env.precision)
+    key = (env.task_name, env.capacity, env.precision, env.physics)
     if key not in _PROGRAMS:
         def run(state, actions, params):
             def one(st, a):
@@ -32,7 +32,7 @@ def _chunk_runner(env: Env):
 
 @with_x64
 def replay(task, body, actions, *, start=None, package_offset=None, goals=None, precision="float64",
-           capacity: Capacity | None = None) -> dict:
+           capacity: Capacity | None = None, physics: str = "exact") -> dict:
     """Run `actions` (T, n_act) open loop in `task` from reset and return what EvoGym would report.
 
     Returns unpadded numpy arrays in EvoGym's point order and sim units: robot_pos and robot_vel
@@ -41,8 +41,10 @@ def replay(task, body, actions, *, start=None, package_offset=None, goals=None, 
     of them together; T' <= T stops at the first terminated step, as EvoGym's episode does. `goals`
     fixes BidirectionalWalker-v0's goal list (voxel x positions, as a recorded case stores them); other
     tasks take none.
+    `physics` is "exact" by default (EvoGym's bits, the parity contract); "fast" replays in the fast
+    physics.
     It runs with JAX's 64-bit types on (`with_x64`), so it works whether or not the caller enabled x64."""
-    env = Env(task, capacity or Capacity(), precision)
+    env = Env(task, capacity or Capacity(), precision, physics)
     if goals is not None and env.task.init_memo is not draw_goals:
         raise ValueError(f"{task} draws no goals at reset, so replay takes no goals=")
     params = env.make_params(body, start=start)

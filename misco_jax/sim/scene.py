@@ -121,6 +121,34 @@ class Terrain:
 
 
 @struct.dataclass
+class FastBody:
+    """A body on the fast physics' shared lattice (lattice.py): masks and per-slot constants."""
+
+    point_of_slot: jnp.ndarray  # (S,) int32 the state's point at each slot (0 where none)
+    slot_of_point: jnp.ndarray  # (Pm,) int32 the slot of each state point
+    slot_live: jnp.ndarray  # (S,) bool
+    slot_mobile: jnp.ndarray  # (S,) bool
+    edge_live: jnp.ndarray  # (E,) bool
+    edge_rest: jnp.ndarray  # (E,)
+    edge_stiffness: jnp.ndarray  # (E,)
+    edge_actuators: jnp.ndarray  # (E, 2) int32 action ids, -1 for none
+    end_extra: jnp.ndarray  # (E, 2) bool the end sits on its extra slot
+    term_w: jnp.ndarray  # (S, 8) sign of each candidate term, 0 where it is not this body's
+    wave_active: jnp.ndarray  # (Wn, S) bool the slot is moved by its item in the wave
+    wave_mate_extra: jnp.ndarray  # (Wn, S) bool the item's other end sits on its extra slot
+    cell_points: jnp.ndarray  # (Cd, 4) int32 corner slots of the lattice cells, then the objects' cells
+    cell_surface: jnp.ndarray  # (Cd,) bool
+    cell_side_surface: jnp.ndarray  # (Cd, 4) bool
+    cell_object: jnp.ndarray  # (Cd,) int32
+    cell_shared: jnp.ndarray  # (Cd, 4, Cd) bool
+    unstable_pairs: jnp.ndarray  # (Cr, Cr) bool in lattice cell order
+    corner_extra: jnp.ndarray  # (Cd, 4) bool the cell's corner sits on its vertex's extra slot
+    pair_shared: jnp.ndarray  # (Pr, 2, 4) bool the robot's own pairs (lattice.py): corner k of i is a
+    # point of j, and of j in i
+    pair_unstable: jnp.ndarray  # (Pr,) bool the pair counts for the self-collision detector
+
+
+@struct.dataclass
 class SimBody:
     """One robot (padded) together with the task's movable objects, in one mobile index space."""
 
@@ -160,6 +188,7 @@ class SimBody:
     cell_bits: jnp.ndarray  # (Cr, Nr) int32
     node_children: jnp.ndarray  # (Nr, 2) int32
     tree_levels: jnp.ndarray  # () int32 height of the robot's tree
+    lattice: FastBody | None = None  # the same body on the fast physics' lattice (lattice.py)
 
 
 @dataclasses.dataclass(frozen=True)
