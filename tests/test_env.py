@@ -61,16 +61,17 @@ def test_vmap_equals_one_at_a_time(env, bodies):
         np.testing.assert_allclose(ret_b[i], ret, rtol=0, atol=1e-9)
 
 
-def test_contact_chunks_change_speed_not_results(env, bodies):
-    """The narrow phase runs in chunks of `Capacity.pairs / 2` leaf visits (in EvoGym's walk order)
+def test_contact_chunks_change_speed_not_results(bodies):
+    """In exact physics, the narrow phase runs in chunks of `Capacity.pairs / 2` leaf visits (in EvoGym's walk order)
     and `contacts` hits until every visit and hit is done, each selection pass sorting `visits` of
     them: passes of 6 visits in chunks of 2 and 1 hit (several passes and chunks in nearly every
     substep, each hit its own) and the default (one pass of one 16-visit chunk) give the same bits,
     also under a nested vmap (the population x envs layout of PPO), where the loop runs until the
     busiest env of both axes is done."""
+    env = misco_jax.make(TASK, physics="exact")
     params = env.make_batch_params(bodies[:8])
     want = _rollout(env, params, 10, batched=True)
-    other = misco_jax.make(TASK, capacity=Capacity(pairs=4, contacts=1, visits=6))
+    other = misco_jax.make(TASK, capacity=Capacity(pairs=4, contacts=1, visits=6), physics="exact")
     for got, ref in zip(_rollout(other, other.make_batch_params(bodies[:8]), 10, batched=True), want):
         np.testing.assert_array_equal(got, ref)
     axes = env.batch_axes()

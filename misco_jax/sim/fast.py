@@ -208,24 +208,27 @@ def _candidates(px, py, fl, pre, terrain: Terrain, layout, t: LatticeTables, cap
     cys = jnp.where(fl.corner_extra, py[t.contact_x], py[t.contact_v])
     lox, hix, loy, hiy = cxs.min(1), cxs.max(1), cys.min(1), cys.max(1)  # (Cd, B)
     surf = fl.cell_surface
+    cd = lox.shape[0]
     iu, ju = t.pair_i, t.pair_j
-    ov = (lox[iu] <= hix[ju]) & (hix[iu] >= lox[ju]) & (loy[iu] <= hiy[ju]) & (hiy[iu] >= loy[ju])
-    ov = ov & surf[iu] & surf[ju]  # (P, B)
+    # dense over ordered cell pairs (broadcasts, no gathers), then the unordered pairs' entries
+    ov_all = ((lox[:, None] <= hix[None]) & (hix[:, None] >= lox[None]) & (loy[:, None] <= hiy[None])
+              & (hiy[:, None] >= loy[None]) & surf[:, None] & surf[None])  # (Cd, Cd, B)
     m = REACH_MARGIN
-
-    def reaches(i, j, shared):  # some corner of cell i, not shared with j, in j's widened box
-        inside = ((cxs[i] >= (lox[j] - m)[:, None]) & (cxs[i] <= (hix[j] + m)[:, None])
-                  & (cys[i] >= (loy[j] - m)[:, None]) & (cys[i] <= (hiy[j] + m)[:, None]))
-        return jnp.any(inside & ~shared, axis=1)
-
-    dd = ov & (reaches(iu, ju, pre["shared_ij"]) | reaches(ju, iu, pre["shared_ji"]))
+    # some corner of cell i, not shared with j, in j's widened box: (Cd i, Cd j, B)
+    inside = ((cxs[:, :, None] >= (lox - m)[None, None]) & (cxs[:, :, None] <= (hix + m)[None, None])
+              & (cys[:, :, None] >= (loy - m)[None, None]) & (cys[:, :, None] <= (hiy + m)[None, None]))
+    r = jnp.any(inside & ~pre["shared"], axis=1)
+    touch = ov_all & (r | jnp.swapaxes(r, 0, 1))
+    flat = jnp.asarray(iu * cd + ju)
+    cd2 = cd * cd
+    ov = ov_all.reshape(cd2, -1)[flat]
+    dd = touch.reshape(cd2, -1)[flat]  # (P, B)
     pr = t.n_robot_pairs
     unstable_count = 2 * jnp.sum(ov[:pr] & fl.pair_unstable, axis=0, dtype=jnp.int32)
 
     # the terrain window: win x win world voxels from each moving cell's floor(lo / 0.1) - 1, read as
     # one slice per cell from the padded box grid (`_terrain_grid`), batch-major from here on
     win = capacity.window
-    cd = lox.shape[0]
     grid_box, grid_id = pre["grid_box"], pre["grid_id"]
     ax = jnp.floor(lox / 0.1).astype(jnp.int32) - 1  # (Cd, B)
     ay = jnp.floor(loy / 0.1).astype(jnp.int32) - 1
@@ -284,11 +287,8 @@ def _terrain_grid(terrain: Terrain, win: int, dtype):
 def _contact_pre(fl, t: LatticeTables, terrain: Terrain, capacity: Capacity, dtype):
     """The contact's tables that hold for a whole env step: corner-sharing flags of every pair (the
     robot's own from the body, the others constant) and the terrain's padded box grid."""
-    b = fl.pair_shared.shape[-1]
-    obj = jnp.broadcast_to(jnp.asarray(t.object_shared)[..., None], t.object_shared.shape + (b,))
-    shared = jnp.concatenate([fl.pair_shared, obj])  # (P, 2, 4, B)
     grid_box, grid_id = _terrain_grid(terrain, capacity.window, dtype)
-    return dict(shared_ij=shared[:, 0], shared_ji=shared[:, 1], grid_box=grid_box, grid_id=grid_id)
+    return dict(shared=fl.cell_shared, grid_box=grid_box, grid_id=grid_id)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -379,7 +379,7 @@ def _batch_major(x):
 
 
 def _substeps_batched(state: SimState, action, parts, terrain: Terrain, layout, t: LatticeTables,
-                      capacity: Capacity):
+                      capacity: Capacity, substeps: int = SUBSTEPS):
     """env_substeps for a batch (leading axis B of state, action, body parts and layout; the terrain
     shared): the body's parts are (its FastBody, its surface-cell count, its point mask)."""
     lat, n_surface, point_mask = parts
@@ -427,7 +427,7 @@ def _substeps_batched(state: SimState, action, parts, terrain: Terrain, layout, 
 
     false = jnp.zeros(layout.shape, bool)
     init = ((pos[:, 0], pos[:, 1], vel[:, 0], vel[:, 1], fdv[:, 0], fdv[:, 1]), false, false)
-    (st, aborted, overflow), _ = jax.lax.scan(substep, init, None, length=SUBSTEPS)
+    (st, aborted, overflow), _ = jax.lax.scan(substep, init, None, length=substeps)
 
     # back to EvoGym's point order; padded points keep their place
     def back(x, y, old):
@@ -442,12 +442,12 @@ def _substeps_batched(state: SimState, action, parts, terrain: Terrain, layout, 
 
 
 @functools.lru_cache(maxsize=None)
-def _stepper(t: LatticeTables, capacity: Capacity):
+def _stepper(t: LatticeTables, capacity: Capacity, substeps: int):
     """The per-env env_substeps of one (tables, capacity), whose vmap (nested too) runs the batched
     kernel: a custom_vmap rule merges every batch axis into the kernel's one."""
 
     def kernel(state, action, body, terrain, layout):
-        return _substeps_batched(state, action, body, terrain, layout, t, capacity)
+        return _substeps_batched(state, action, body, terrain, layout, t, capacity, substeps)
 
     def one_env(fn, state, action, body, terrain, layout):
         one = jax.tree.map(lambda x: x[None], (state, action, body, layout))
@@ -491,8 +491,9 @@ def _merge_rule(batched, plain, n, in_batched, args, lead: int):
 
 
 def env_substeps(state: SimState, action, body: SimBody, terrain: Terrain, layout, tables: LatticeTables,
-                 capacity: Capacity):
-    """30 substeps under one action on the lattice: (state, aborted, overflow), as
-    `physics.env_substeps`. The state stays in EvoGym's point order; vmap runs the batched kernel."""
+                 capacity: Capacity, substeps: int = SUBSTEPS):
+    """`substeps` (30: one env step) substeps under one action on the lattice: (state, aborted,
+    overflow), as `physics.env_substeps`. The state stays in EvoGym's point order; vmap runs the
+    batched kernel."""
     parts = (body.lattice, body.n_surface, body.point_mask)
-    return _stepper(tables, capacity)(state, action, parts, terrain, jnp.asarray(layout, jnp.int32))
+    return _stepper(tables, capacity, substeps)(state, action, parts, terrain, jnp.asarray(layout, jnp.int32))
