@@ -8,8 +8,8 @@ import time
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.eda import GROUPS
-from misco_jax.runs import (PRESET_TASKS, PRESETS, Run, RunError, add_algorithm_flags, algorithm_flags, build_config,
-                            default_out, print_summary)
+from misco_jax.runs import (PRESET_TASKS, PRESETS, Run, RunError, add_algorithm_flags, add_physics_flag, algorithm_flags,
+                            build_config, default_out, print_summary, recorded_physics)
 from misco_jax.runtime import configure_command_line
 from misco_jax.sharding import population_mesh
 
@@ -26,14 +26,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--generations", type=int, default=None, help="override the preset's generations")
     p.add_argument("--seed", type=int, default=0)
     add_algorithm_flags(p)
+    add_physics_flag(p)
     p.add_argument("--out", default=None, help="run directory (default runs/<algo>-<tasks>-seed<seed>)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.add_argument("--no-progress", action="store_true")
     return p
 
 
-def make_config(args):
-    return build_config(args.algo, args.tasks, args.preset, args.generations, **algorithm_flags(args))
+def make_config(args, physics: str = "fast"):
+    return build_config(args.algo, args.tasks, args.preset, args.generations, physics=physics,
+                        **algorithm_flags(args))
 
 
 def main(argv=None) -> int:
@@ -42,10 +44,13 @@ def main(argv=None) -> int:
     if args.tasks is None:
         args.tasks = PRESET_TASKS[args.preset]
     try:
-        config = make_config(args)
+        config = make_config(args, args.physics or "fast")
+        out = args.out or default_out(args.algo, args.tasks, config, args.seed)
+        physics = recorded_physics(out, args.physics) if args.resume else (args.physics or "fast")
+        if physics != config.ppo.physics:
+            config = make_config(args, physics)
     except ValueError as e:
         parser.error(str(e))
-    out = args.out or default_out(args.algo, args.tasks, config, args.seed)
     configure_command_line()
     try:
         run = Run(out, config, args.preset, args.seed, args.resume)

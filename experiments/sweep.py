@@ -24,8 +24,8 @@ import jax
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.eda import GROUPS
-from misco_jax.runs import (PRESETS, Run, RunError, add_algorithm_flags, algorithm_flags, build_config, changed_flags,
-                            print_summary)
+from misco_jax.runs import (PRESETS, Run, RunError, add_algorithm_flags, add_physics_flag, algorithm_flags, build_config,
+                            changed_flags, print_summary, recorded_physics)
 from misco_jax.runtime import configure_command_line
 from misco_jax.sharding import population_mesh
 
@@ -39,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--preset", default="smoke", choices=sorted(PRESETS))
     p.add_argument("--generations", type=int, default=None, help="override the preset's generations")
     add_algorithm_flags(p)  # applied to every run; run names then carry them (method_label)
+    add_physics_flag(p)
     p.add_argument("--out", default=os.path.join("runs", "sweep"), help="folder holding one run directory per run")
     p.add_argument("--resume", action="store_true", help="continue the sweep in --out")
     p.add_argument("--devices", type=int, default=None,
@@ -76,10 +77,18 @@ def main(argv=None) -> int:
     runs = []
     try:
         for algo, group, seed in itertools.product(algos, groups, args.seeds):
-            config = build_config(algo, group, args.preset, args.generations, **algorithm_flags(args))
+            config = build_config(algo, group, args.preset, args.generations, physics=args.physics or "fast",
+                                  **algorithm_flags(args))
             out = os.path.join(args.out, run_name(config, group, seed))
             resume = args.resume and os.path.exists(os.path.join(out, "config.json"))
+            physics = recorded_physics(out, args.physics) if resume else (args.physics or "fast")
+            if physics != config.ppo.physics:
+                config = build_config(algo, group, args.preset, args.generations, physics=physics,
+                                      **algorithm_flags(args))
             runs.append(Run(out, config, args.preset, seed, resume, write=primary))
+        if len({r.config.ppo.physics for r in runs}) > 1:
+            raise ValueError("the sweep's runs train in different physics (runs from before --physics resume in "
+                             "exact); pass --physics, or sweep them apart")
     except ValueError as e:
         parser.error(str(e))
     except RunError as e:

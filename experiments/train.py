@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-interval", type=int, default=50)
     p.add_argument("--bootstrap-truncation", action="store_true",
                    help="bootstrap from the value at time limits instead of treating them as terminal")
+    p.add_argument("--physics", choices=("fast", "exact"), default="fast",
+                   help="the simulator: fast (default) or exact (EvoGym's float64 bits, slower)")
     p.add_argument("--json", action="store_true", help="print the results list as the last line of stdout")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -66,12 +68,13 @@ def main(argv=None) -> list[dict]:
         bodies = parse_bodies(args.bodies)
         config = PPOConfig(num_updates=args.updates, eval_interval=args.eval_interval, protocol=args.protocol,
                            final_episodes=args.final_episodes,
-                           hyper=PPOHyperparams(bootstrap_truncation=float(args.bootstrap_truncation)))
+                           hyper=PPOHyperparams(bootstrap_truncation=float(args.bootstrap_truncation)),
+                           physics=args.physics)
     except ValueError as e:
         build_parser().error(str(e))
     height = max(5, *(b.shape[0] for b in bodies))
     width = max(5, *(b.shape[1] for b in bodies))
-    env = misco_jax.make(args.task, Capacity(height=height, width=width))
+    env = misco_jax.make(args.task, Capacity(height=height, width=width), physics=config.physics)
     members = [(bi, seed) for bi in range(len(bodies)) for seed in args.seeds]
     try:
         env_params = env.make_batch_params([bodies[bi] for bi, _ in members])

@@ -98,9 +98,34 @@ def preset_fields(algo: str, preset: str, generations=None) -> dict:
     return fields
 
 
-def build_config(algo: str, tasks: str, preset: str, generations=None, **flags):
-    """The algorithm's config; flags it has no field for (MISCO's --selection for GA, say) are ignored."""
-    return registry.make_config(algo, tasks=parse_tasks(tasks), **preset_fields(algo, preset, generations), **flags)
+def build_config(algo: str, tasks: str, preset: str, generations=None, physics: str = "fast", **flags):
+    """The algorithm's config; flags it has no field for (MISCO's --selection for GA, say) are ignored.
+    `physics` is the simulator its PPO trains in (PPOConfig.physics)."""
+    fields = preset_fields(algo, preset, generations)
+    fields["ppo"] = dataclasses.replace(fields["ppo"], physics=physics)
+    return registry.make_config(algo, tasks=parse_tasks(tasks), **fields, **flags)
+
+
+def add_physics_flag(parser) -> None:
+    parser.add_argument("--physics", choices=("fast", "exact"), default=None,
+                        help="the simulator PPO trains in: fast (default for a new run) or exact (EvoGym's float64 "
+                             "bits, slower); --resume keeps the run's own (exact for runs from before this flag)")
+
+
+def recorded_physics(out: str, requested):
+    """The physics of a run: `requested` where given, else the one its config.json records (a run from
+    before the field existed trained in exact), else fast for a new run."""
+    if requested is not None:
+        return requested
+    path = os.path.join(out, "config.json")
+    if not os.path.exists(path):
+        return "fast"
+    with open(path) as fh:
+        return _saved_physics(json.load(fh))
+
+
+def _saved_physics(saved: dict) -> str:
+    return saved.get("config", {}).get("ppo", {}).get("physics", "exact")
 
 
 def config_record(config, preset: str, seed: int) -> dict:
@@ -186,11 +211,11 @@ def write_pool(run: RunDir, state, tasks) -> None:
 
 # ------------------------------------------------------------------------------------------- artefacts
 @functools.cache
-def _episode_program(task: str):
+def _episode_program(task: str, physics: str = "fast"):
     """One compiled deterministic episode of a padded actor in `task`: every step's positions and flags.
 
-    Shared by every body and controller of the task (they are data), so one compile per task."""
-    env = misco_jax.make(task)
+    Shared by every body and controller of the task (they are data), so one compile per task and physics."""
+    env = misco_jax.make(task, physics=physics)
 
     def episode(key, params, actor):
         obs, state = env.reset(key, params)
@@ -206,11 +231,11 @@ def _episode_program(task: str):
     return env, jax.jit(episode)
 
 
-def rollout_frames(task: str, controller: LoadedController, every: int = 4):
+def rollout_frames(task: str, controller: LoadedController, every: int = 4, physics: str = "fast"):
     """A deterministic episode of the controller in misco-jax: positions every `every` steps, up to the
     termination (one compiled scan; the in-graph float32 actor may round differently from the numpy one,
-    which matters to a picture no more than to EvoGym's own renderer)."""
-    env, episode = _episode_program(task)
+    which matters to a picture no more than to EvoGym's own renderer), and the episode's return."""
+    env, episode = _episode_program(task, physics)
     params = env.make_params(controller.body)
     actor = controller.padded_actor(env.obs_mask(params), env.action_size)
     start, pos, reward, terminated = jax.device_get(episode(jax.random.PRNGKey(2), params, actor))
@@ -237,17 +262,23 @@ def write_artefacts(run: RunDir, config, rows: list[dict]) -> list[dict]:
         best_body = np.asarray(task_rows[best_i]["body"])
         viz.save_body_png(best_body, run.file("best", f"{task}.png"), title=f"{task}: {fitness[best_i]:.3f}")
         ctrl_path = run.file("best", f"{task}.npz")
+        physics = config.ppo.physics
+        rescore = {}
         if os.path.exists(ctrl_path):
+            # the best controller's deterministic episode in the run's physics and again in exact
             ctrl = load_controller(ctrl_path)
-            frames, robot_cells, other_cells, t_polys, _ = rollout_frames(task, ctrl)
+            frames, robot_cells, other_cells, t_polys, ret = rollout_frames(task, ctrl, physics=physics)
             viz.save_rollout_gif(frames, ctrl.body, robot_cells, other_cells, t_polys, run.file("best", f"{task}.gif"),
                                  title=task)
+            exact_ret = ret if physics == "exact" else rollout_frames(task, ctrl, physics="exact")[-1]
+            rescore = {"episode": ret, "episode_exact": exact_ret}
         n = np.arange(1, len(fitness) + 1)
         curves_best[task] = (n, metrics.best_so_far(fitness))
         curves_cfta[task] = (n, metrics.cfta(fitness))
         kdes[task] = metrics.fitness_kde(fitness)
         summary.append({"task": task, "evaluations": len(fitness), "best": float(fitness[best_i]),
-                        "mean": float(np.mean(fitness)), "best_body": best_body.tolist()})
+                        "mean": float(np.mean(fitness)), "best_body": best_body.tolist(), "physics": physics,
+                        **rescore})
     viz.plot_curves(curves_best, run.file("plots", "best_fitness.png"), "best fitness", title=config.algo)
     viz.plot_curves(curves_cfta, run.file("plots", "cfta.png"), "CFTA (mean fitness so far)", title=config.algo)
     viz.plot_curves(kdes, run.file("plots", "kde.png"), "density", xlabel="fitness", title=config.algo)
@@ -255,11 +286,16 @@ def write_artefacts(run: RunDir, config, rows: list[dict]) -> list[dict]:
 
 
 def print_summary(summary: list[dict], seconds: float) -> None:
-    print("\n| task | evaluations | best fitness | mean fitness (CFTA) | best body |", file=sys.stderr)
-    print("| --- | --- | --- | --- | --- |", file=sys.stderr)
+    """The run's table: per task its best and mean fitness (in the run's physics) and the best saved
+    controller's deterministic episode return in that physics and re-scored in exact."""
+    print("\n| task | physics | evaluations | best fitness | mean fitness (CFTA) | best's episode | same in exact "
+          "| best body |", file=sys.stderr)
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |", file=sys.stderr)
+    fmt = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
     for s in summary:
         body = "/".join("".join(str(v) for v in row) for row in s["best_body"])
-        print(f"| {s['task']} | {s['evaluations']} | {s['best']:.4f} | {s['mean']:.4f} | {body} |", file=sys.stderr)
+        print(f"| {s['task']} | {s.get('physics', 'exact')} | {s['evaluations']} | {s['best']:.4f} | {s['mean']:.4f} "
+              f"| {fmt(s.get('episode'))} | {fmt(s.get('episode_exact'))} | {body} |", file=sys.stderr)
     print(f"({seconds:.0f} s)", file=sys.stderr)
 
 
@@ -284,6 +320,8 @@ class Run:
                 raise RunError(f"--resume: {out} holds no run (no config.json)")
             with open(run.file("config.json")) as fh:
                 saved = json.load(fh)
+            if isinstance(saved.get("config", {}).get("ppo"), dict):  # written before PPOConfig.physics: exact
+                saved["config"]["ppo"].setdefault("physics", _saved_physics(saved))
             if saved != self.record:
                 diff = sorted(k for k in set(saved.get("config", {})) | set(self.record["config"])
                               if saved.get("config", {}).get(k) != self.record["config"].get(k))

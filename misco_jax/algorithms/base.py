@@ -191,7 +191,7 @@ def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *
     n = len(bodies)
     if n == 0:
         return Evaluation(np.zeros(0), np.zeros(0, bool), lambda i: {})
-    env = misco_jax.make(task)
+    env = misco_jax.make(task, physics=ppo.physics)
     env_params = env.make_batch_params(list(bodies))
     keys = jnp.stack([jax.random.PRNGKey(ppo_seed)] * n)
     controllers, fitness, metrics = ppo_train(keys, env, env_params, ppo, progress=progress, mesh=mesh)

@@ -85,6 +85,7 @@ class PPOConfig:
     hidden_sizes: tuple = (64, 64)
     block_updates: int = 10  # most updates per compiled call (the host reports progress between calls)
     hyper: PPOHyperparams = dataclasses.field(default_factory=PPOHyperparams)
+    physics: str = "fast"  # the simulator the controllers train in: "fast", or "exact" (EvoGym's bits)
 
     def __post_init__(self):
         for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "num_updates", "eval_interval",
@@ -98,6 +99,8 @@ class PPOConfig:
                              f"num_envs * num_steps = {batch} transitions")
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"PPOConfig.protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
+        if self.physics not in ("fast", "exact"):
+            raise ValueError(f"PPOConfig.physics must be 'fast' or 'exact', got {self.physics!r}")
         sizes = tuple(self.hidden_sizes)
         if not sizes or any(not isinstance(h, (int, np.integer)) or h <= 0 for h in sizes):
             raise ValueError(f"PPOConfig.hidden_sizes must be positive integers, got {self.hidden_sizes!r}")
