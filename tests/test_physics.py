@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import misco_jax
-from misco_jax.sim import physics
+from misco_jax.sim import fast, physics
 from misco_jax.sim.body import compile_object, rigid_waves
 
 BODY = np.array([[3, 3, 3], [3, 0, 3], [3, 3, 3]])  # a ring: 8 surface cells
@@ -38,16 +38,18 @@ def test_instability_counts_ordered_non_adjacent_pairs():
     assert bool(physics.instability(jnp.asarray(overlap), body))
 
 
-def test_abort_reports_the_previous_snapshot(monkeypatch):
-    env = misco_jax.make("Walker-v0")
+@pytest.mark.parametrize("kind", ["exact", "fast"])
+def test_abort_reports_the_previous_snapshot(monkeypatch, kind):
+    env = misco_jax.make("Walker-v0", physics=kind)
     params = env.make_params(BODY)
     obs0, state = env.reset_to_layout(0, params)
     step = env.step_no_reset
     obs1, state1, _, _, _ = jax.jit(step)(state, jnp.full(env.action_size, 1.3), params)
     def fake(overlap, body):  # the detector fires in the first substep of the next env step
-        return jnp.array(True)
+        return jnp.ones(jnp.shape(body), bool) if kind == "fast" else jnp.array(True)
 
-    monkeypatch.setattr(physics, "instability", fake)
+    monkeypatch.setattr(fast if kind == "fast" else physics, "instability", fake)
+    fast._stepper.cache_clear()  # the fast kernel is built once per env: rebuild it with the fake
     obs2, state2, reward, terminated, info = step(state1, jnp.full(env.action_size, 1.3), params)
     assert bool(info["unstable"]) and bool(terminated)
     np.testing.assert_array_equal(np.asarray(obs2), np.asarray(obs1))

@@ -370,6 +370,12 @@ def _lattice_rigid_clamp(px, py, flags, t: LatticeTables):
     return px[:-1], py[:-1]
 
 
+def instability(count, n_surface):
+    """EvoGym's self-collision detector (physics.instability): more ordered far surface pairs whose
+    boxes overlap than the robot has surface cells."""
+    return count > n_surface
+
+
 def _batch_minor(x):
     return jnp.moveaxis(x, 0, -1)
 
@@ -396,7 +402,7 @@ def _substeps_batched(state: SimState, action, parts, terrain: Terrain, layout, 
         (px, py, vx, vy, fx_, fy_), aborted, overflow = carry
         fd_b = _batch_major(jnp.stack([fx_, fy_], axis=1))  # (B, S, 2)
         contact, count, spill, _ = _lattice_contact(px, py, fd_b, fl, pre, terrain, layout, t, capacity)
-        unstable = count > n_surface
+        unstable = instability(count, n_surface)
         cx, cy = contact[:, 0], contact[:, 1]
         dx, dy, length, _ = _lengths(px, py, fl, t)
         rest = length + RELAX * (targets - length)
