@@ -29,7 +29,7 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import misco_jax  # noqa: E402
-from benchmarks.common import machine_name, write_result  # noqa: E402
+from benchmarks.common import commit, machine_name, write_result  # noqa: E402
 from misco_jax.sim import physics  # noqa: E402
 from misco_jax.bodies import sample_robot  # noqa: E402
 
@@ -85,22 +85,48 @@ def demand_program(env):
     return jax.jit(jax.vmap(one_body, in_axes=(env.batch_axes(), 0)))
 
 
-def hunt(task: str, bodies, actions) -> dict:
-    env = misco_jax.make(task)
+def fast_program(env):
+    """Per body, in the fast physics: whether any env step raised the window flag or aborted, and
+    whether every state stayed finite (its contact has no buffer: the chunks loop until done)."""
+    def one_body(params, actions):
+        _, state = env.reset_to_layout(0, params)
+
+        def step(carry, action):
+            st, flags = carry
+            _, st, _, _, info = env.step_no_reset(st, action, params)
+            flags = dict(overflow=flags["overflow"] | info["contact_overflow"],
+                         unstable=flags["unstable"] + info["unstable"],
+                         finite=flags["finite"] & jnp.all(jnp.isfinite(st.sim.pos)))
+            return (st, flags), None
+
+        flags = dict(overflow=jnp.array(False), unstable=jnp.int32(0), finite=jnp.array(True))
+        return jax.lax.scan(step, (state, flags), actions)[0][1]
+
+    return jax.jit(jax.vmap(one_body, in_axes=(env.batch_axes(), 0)))
+
+
+def hunt(task: str, bodies, actions, physics_name: str = "exact") -> dict:
+    env = misco_jax.make(task, physics=physics_name)
     params = env.make_batch_params(bodies)
     padded = np.ones((len(bodies), actions[0].shape[0], env.action_size))
     for i, a in enumerate(actions):
         padded[i, :, : a.shape[1]] = a
-    with jax.enable_x64(True):
-        stats = jax.tree.map(np.asarray, demand_program(env)(params, jnp.asarray(padded)))
     raised = []
     for i, (b, a) in enumerate(zip(bodies, actions)):
         try:
-            misco_jax.replay(task, b, a)
+            misco_jax.replay(task, b, a, physics=physics_name)
         except Exception as e:  # any failure counts, and is shown
             raised.append(f"{i}: {type(e).__name__}: {e}")
+    if physics_name == "fast":
+        with jax.enable_x64(True):
+            flags = jax.tree.map(np.asarray, fast_program(env)(params, jnp.asarray(padded)))
+        return {"task": task, "physics": "fast", "bodies": len(bodies), "steps": int(actions[0].shape[0]),
+                "overflow": int(flags["overflow"].sum()), "unstable_steps": int(flags["unstable"].sum()),
+                "non_finite": int((~flags["finite"]).sum()), "replay_raised": len(raised), "raised": raised[:5]}
+    with jax.enable_x64(True):
+        stats = jax.tree.map(np.asarray, demand_program(env)(params, jnp.asarray(padded)))
     cap = env.capacity
-    return {"task": task, "bodies": len(bodies), "steps": int(actions[0].shape[0]),
+    return {"task": task, "physics": "exact", "bodies": len(bodies), "steps": int(actions[0].shape[0]),
             "substeps": int(stats["substeps"].sum()),
             "max_pairs": int(stats["pairs"].max()), "max_hits": int(stats["hits"].max()),
             "max_span": int(stats["span"].max()),
@@ -117,6 +143,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--tasks", nargs="*", default=list(misco_jax.TASKS))
     ap.add_argument("--steps", type=int, default=None, help="env steps per body (default: the task's max_steps)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--physics", choices=("exact", "fast"), default="exact",
+                    help="exact: every substep's contact demand too; fast: the fast physics' flags and replays")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--no-record", action="store_true")
     args = ap.parse_args(argv)
@@ -136,14 +164,33 @@ def main(argv=None) -> dict:
         steps = args.steps or misco_jax.make(task).max_steps
         bodies = [sample_robot(rng) for _ in range(n)]
         actions = [held_actions(rng, steps, int(np.isin(b, (3, 4)).sum())) for b in bodies]
-        row = hunt(task, bodies, actions)
+        row = hunt(task, bodies, actions, args.physics)
         rows.append(row)
+        if args.physics == "fast":
+            print(f"{task:18s} bodies {row['bodies']:3d}  overflow {row['overflow']}  unstable steps "
+                  f"{row['unstable_steps']}  non-finite {row['non_finite']}  replay raised {row['replay_raised']}",
+                  flush=True)
+            for msg in row["raised"]:
+                print("   ", msg)
+            continue
         print(f"{task:18s} bodies {row['bodies']:3d}  substeps {row['substeps']:9d}  max pairs {row['max_pairs']:4d}  "
               f"hits {row['max_hits']:4d}  span {row['max_span']}  past one chunk {row['substeps_past_one_chunk']:6d}  "
               f"past window {row['substeps_past_window']}  overflow {row['overflow']}  replay raised {row['replay_raised']}",
               flush=True)
         for msg in row["raised"]:
             print("   ", msg)
+    if args.physics == "fast":
+        summary = {"physics": "fast", "bodies": sum(r["bodies"] for r in rows), "tasks": len(rows), "seed": args.seed,
+                   "overflow": sum(r["overflow"] for r in rows), "non_finite": sum(r["non_finite"] for r in rows),
+                   "unstable_steps": sum(r["unstable_steps"] for r in rows),
+                   "replay_raised": sum(r["replay_raised"] for r in rows),
+                   "seconds": round(time.perf_counter() - t0, 1), "machine": machine_name(), "commit": commit(),
+                   "rows": rows}
+        if not args.no_record:
+            write_result("contact_hunt", summary, ("machine", "bodies", "seed", "physics"))
+        if args.json:
+            print(json.dumps(summary))
+        return summary
     summary = {"bodies": sum(r["bodies"] for r in rows), "tasks": len(rows), "seed": args.seed,
                "substeps": sum(r["substeps"] for r in rows),
                "substeps_past_one_chunk": sum(r["substeps_past_one_chunk"] for r in rows),

@@ -18,6 +18,7 @@ dx <= 1e-12 also says the hit sets and edges agree. Results go to benchmarks/res
 from __future__ import annotations
 
 import argparse
+import functools
 import glob
 import os
 import sys
@@ -26,8 +27,6 @@ import time
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import misco_jax  # noqa: E402
-
-misco_jax.configure(x64=True)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
@@ -40,27 +39,29 @@ TIE = 1e-12  # a predicate margin below TIE * 0.1 sim units decides nothing repr
 DX, DV = 1e-12, 1e-8  # the targets for non-tie states
 
 
+def exact_states(env, params, actions, layout):
+    """Every exact env state of an open-loop run from reset (the state after each step)."""
+    _, state = env.reset_to_layout(layout, params)
+
+    def keep(st, a):
+        st = env.step_no_reset(st, a, params)[1]
+        return st, st
+    return jax.lax.scan(keep, state, actions)[1]
+
+
+def substep_pair(env, state, action, params):
+    """One substep from `state` in each physics: (exact's SimState, fast's SimState)."""
+    targets = physics.actuation_targets(action, params.body)
+    ex, _, _ = physics.substep(state.sim, targets, params.body, params.terrain, state.layout, env.capacity)
+    fa, _, _ = fast.env_substeps(state.sim, action, params.body, params.terrain, state.layout, env.lattice,
+                                 env.capacity, substeps=1)
+    return ex, fa
+
+
 def _programs(task: str):
     exact = misco_jax.make(task, physics="exact")
-    fst = misco_jax.make(task, physics="fast")
-
-    def states(params, actions, layout):
-        _, state = exact.reset_to_layout(layout, params)
-
-        def one(st, a):
-            return exact.step_no_reset(st, a, params)[1], None
-
-        def keep(st, a):
-            st, _ = one(st, a)
-            return st, st
-        return jax.lax.scan(keep, state, actions)[1]
-
-    def one_substep(state, action, params):
-        targets = physics.actuation_targets(action, params.body)
-        ex, _, _ = physics.substep(state.sim, targets, params.body, params.terrain, state.layout, exact.capacity)
-        fa, _, _ = fast.env_substeps(state.sim, action, params.body, params.terrain, state.layout, fst.lattice,
-                                     fst.capacity, substeps=1)
-        return ex, fa
+    states = functools.partial(exact_states, exact)
+    one_substep = functools.partial(substep_pair, exact)
 
     def margin(state, action, params):
         """The smallest predicate margin of the state (sim units)."""
@@ -98,6 +99,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-record", action="store_true")
     a = ap.parse_args(argv)
+    misco_jax.configure(x64=True)  # before any JAX computation: float64 host code, XLA-CPU flags
     if a.states_per_case <= 0:
         ap.error("--states-per-case must be positive")
     files = sorted(f for d in a.dirs for f in glob.glob(os.path.join(d, "*.npz")))

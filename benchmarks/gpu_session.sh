@@ -5,8 +5,8 @@
 #   device run, carry [".whl"], command "bash benchmarks/gpu_session.sh", timeout_s 590
 # It installs the wheels, then records into benchmarks/results/ (rows name the GPU) and copies those
 # files to $OUT:
-#   1. simulator throughput, Walker-v0, 4,096, 16,384 and 65,536 envs, float32 then float64, each row
-#      timed for 10 s (sim_throughput.py --seconds);
+#   1. simulator throughput, Walker-v0, 4,096, 16,384 and 65,536 envs, float32 then float64, fast then
+#      exact physics, each row timed for 10 s (sim_throughput.py --seconds);
 #   2. population PPO at the paper's population, 25 bodies for 10 updates on Walker-v0 (then Climber
 #      and DownStepper while the call has time left), extrapolated (and labelled so) to 1,001 updates.
 # QUICK=1 runs the same steps at toy sizes, recording nothing, to check the script on a CPU.
@@ -32,7 +32,7 @@ else BATCHES="4096 16384 65536"; POP=25; UPDATES=10; STEPS=20; SECONDS_PER_ROW=1
 T_SIM=${T_SIM:-170}; T_PPO=${T_PPO:-120}
 for precision in float32 float64; do
   timeout $T_SIM python3 benchmarks/sim_throughput.py --task Walker-v0 --batch $BATCHES --precision $precision \
-    --steps $STEPS --repeats 3 --seconds $SECONDS_PER_ROW --no-evogym $RECORD 2>&1 | grep -v "warp"
+    --physics fast exact --steps $STEPS --repeats 3 --seconds $SECONDS_PER_ROW --no-evogym $RECORD 2>&1 | grep -v "warp"
 done
 for task in Walker-v0 Climber-v0 DownStepper-v0; do
   if [ $((SECONDS + T_PPO)) -gt ${DEADLINE:-560} ]; then echo "skipping $task: the call would run out of time"; continue; fi

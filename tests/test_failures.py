@@ -84,3 +84,21 @@ def test_an_injected_failure_ranks_last_is_logged_and_counted(tmp_path, algo):
     assert sum(r[4] for r in table.csv_rows) == 1
     tr = rep.results.cells[(algo, "Walker-v0")][0]
     assert len(tr.fitness) == len(rows) - 1 and np.isfinite(tr.fitness).all()  # the metrics exclude it
+
+
+def test_physics_is_recorded_and_old_runs_resume_in_exact(tmp_path):
+    """A run records the physics its PPO trains in; a run directory from before the field existed
+    (no ppo.physics in config.json) resumes in exact, and refuses to resume in fast."""
+    from misco_jax.runs import RunError, recorded_physics
+    out = str(tmp_path / "old")
+    config = build_config("ga", "Walker-v0", "tiny", physics="exact")
+    Run(out, config, "tiny", 0, resume=False)
+    path = tmp_path / "old" / "config.json"
+    saved = json.loads(path.read_text())
+    assert saved["config"]["ppo"]["physics"] == "exact"
+    del saved["config"]["ppo"]["physics"]  # as written before PPOConfig.physics
+    path.write_text(json.dumps(saved))
+    assert recorded_physics(out, None) == "exact" and recorded_physics(str(tmp_path / "new"), None) == "fast"
+    Run(out, config, "tiny", 0, resume=True)
+    with pytest.raises(RunError, match="ppo"):
+        Run(out, build_config("ga", "Walker-v0", "tiny"), "tiny", 0, resume=True)

@@ -2,6 +2,7 @@
 lattice's boundary, and the batching contract (vmap, nested vmap, batch size)."""
 import functools
 import os
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -10,8 +11,10 @@ import pytest
 
 import misco_jax
 from misco_jax.bodies import sample_robot
-from misco_jax.sim import fast, physics
 from misco_jax.sim.numerics import with_x64
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from benchmarks.fast_vs_exact import exact_states, substep_pair  # noqa: E402
 
 DATA = os.path.join(os.path.dirname(__file__), "data", "parity")
 CASES = ["Walker-v0__mixed__hold.npz", "Carrier-v0__walker__hold.npz", "Catcher-v0__s0__sine.npz"]
@@ -24,26 +27,11 @@ def _case(name):
 
 @functools.cache
 def _programs(task):
-    """Jitted: k exact env steps from reset (open loop), and one substep in each physics."""
+    """Jitted: the exact states of an open-loop run, and one substep from each in both physics."""
     exact = misco_jax.make(task, physics="exact")
-    fst = misco_jax.make(task, physics="fast")
-
-    def states(params, actions, layout):
-        _, state = exact.reset_to_layout(layout, params)
-
-        def one(st, a):
-            _, st, _, _, _ = exact.step_no_reset(st, a, params)
-            return st, st
-        return jax.lax.scan(one, state, actions)[1]
-
-    def one_substep(state, action, params):
-        targets = physics.actuation_targets(action, params.body)
-        ex, _, _ = physics.substep(state.sim, targets, params.body, params.terrain, state.layout, exact.capacity)
-        fa, _, _ = fast.env_substeps(state.sim, action, params.body, params.terrain, state.layout, fst.lattice,
-                                     fst.capacity, substeps=1)
-        return ex, fa
-
-    return exact, jax.jit(with_x64(states)), jax.jit(with_x64(jax.vmap(one_substep, in_axes=(0, 0, None))))
+    states = functools.partial(exact_states, exact)
+    pair = jax.vmap(functools.partial(substep_pair, exact), in_axes=(0, 0, None))
+    return exact, jax.jit(with_x64(states)), jax.jit(with_x64(pair))
 
 
 @pytest.mark.parametrize("name", CASES)

@@ -143,7 +143,8 @@ def test_kill_and_resume_gives_the_same_run(tmp_path, cli_env):
     for name in ("config.json", "evaluations.jsonl", "pool.npz", "best/Walker-v0.png", "best/Walker-v0.gif",
                  "plots/best_fitness.png", "plots/cfta.png", "plots/kde.png"):
         assert (full / name).exists(), name
-    assert "| Walker-v0 | 9 |" in err  # the closing summary table
+    assert "| Walker-v0 | fast | 9 |" in err  # the closing summary table: task, physics, evaluations
+    assert "same in exact" in err  # the best controller re-scored in exact
 
     # killed with SIGKILL just after a checkpoint, then resumed: the same run as the straight one
     killed = tmp_path / "killed"
