@@ -27,6 +27,7 @@ from misco_jax.sim.physics import (CONTACT_DAMPING, CONTACT_K, CONTACT_OFFSET, D
                                    GROUND_K, PARALLEL_EPS, REACH_MARGIN, RELAX, RIGID_GAIN, RIGID_MAX, RIGID_MIN,
                                    SUBSTEPS, SimState, actuation_targets, packed_mask, take_ranks)
 from misco_jax.sim.lattice import LatticeTables
+from misco_jax.sim.numerics import cross, mul
 from misco_jax.sim.scene import Capacity, SimBody, Terrain
 
 
@@ -55,8 +56,10 @@ def _hits(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, hit_from, *, 
     shared = jnp.any(m_pts[:, :, None] == r_pts[:, None, :], axis=-1)
     rel = r_pos[:, None, :, :] - p_pos[:, :, None, :]
     tl, tr, br, bl = rel[..., 0, :], rel[..., 1, :], rel[..., 2, :], rel[..., 3, :]
-    alpha, beta, gamma = _cross(tl, tr), _cross(tr, br), _cross(br, tl)
-    delta, eps = _cross(tl, bl), _cross(bl, br)
+    # unfused (numerics.cross): a corner exactly on a side gives exactly 0, as in exact; a fused
+    # product's rounding error would give it either sign (Traverser-v0's stacked blocks)
+    alpha, beta, gamma = cross(tl, tr), cross(tr, br), cross(br, tl)
+    delta, eps = cross(tl, bl), cross(bl, br)
     inside = (((gamma * alpha >= 0) & (gamma * beta >= 0)) | ((gamma * delta >= 0) & (gamma * eps >= 0)))
     hit = pvalid[:, None] & ~shared & inside  # (K1, 4)
 
@@ -78,17 +81,17 @@ def _hits(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, hit_from, *, 
     d1 = jnp.stack([q_prev, q_next], 1) - a1
     d2 = rb - ra  # (K2, 4, 2)
     d1e, d2e = d1[:, :, None, :], d2[:, None, :, :]
-    det = -d1e[..., 0] * d2e[..., 1] + d2e[..., 0] * d1e[..., 1]
+    det = -mul(d1e[..., 0], d2e[..., 1]) + mul(d2e[..., 0], d1e[..., 1])
     q = ra[:, None, :, :] - a1[:, :, None, :]
     par = jnp.abs(det) < PARALLEL_EPS
     safe = jnp.where(par, 1.0, det)
-    t = (-d2e[..., 1] * q[..., 0] + d2e[..., 0] * q[..., 1]) / safe
-    s = (-d1e[..., 1] * q[..., 0] + d1e[..., 0] * q[..., 1]) / safe
+    t = (-mul(d2e[..., 1], q[..., 0]) + mul(d2e[..., 0], q[..., 1])) / safe
+    s = (-mul(d1e[..., 1], q[..., 0]) + mul(d1e[..., 0], q[..., 1])) / safe
     crosses = ~par & (t >= 0) & (t <= 1) & (s >= 0) & (s <= 1)
     viable = surface & jnp.any(crosses, axis=1)
     seg_len = jnp.sqrt(_dot(d2, d2))
     short = seg_len < 1e-6
-    dist = jnp.where(short, 1000.0, jnp.abs(_cross(d2, P[:, None, :] - ra)) / jnp.where(short, 1.0, seg_len))
+    dist = jnp.where(short, 1000.0, jnp.abs(cross(d2, P[:, None, :] - ra)) / jnp.where(short, 1.0, seg_len))
     masked = jnp.where(viable, dist, jnp.inf)
     # the first minimum wins ties, as in exact; a select chain, not argmin, whose lowering takes its
     # index type from the process's x64 setting (physics.hit_updates)
