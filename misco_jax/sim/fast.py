@@ -31,10 +31,6 @@ from misco_jax.sim.numerics import cross, mul
 from misco_jax.sim.scene import Capacity, SimBody, Terrain
 
 
-def _cross(a, b):
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
 def _dot(a, b):
     return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
 
@@ -288,8 +284,8 @@ def _terrain_grid(terrain: Terrain, win: int, dtype):
 
 
 def _contact_pre(fl, t: LatticeTables, terrain: Terrain, capacity: Capacity, dtype):
-    """The contact's tables that hold for a whole env step: corner-sharing flags of every pair (the
-    robot's own from the body, the others constant) and the terrain's padded box grid."""
+    """The contact's tables that hold for a whole env step: the cells' corner-sharing flags (Cd, 4, Cd, B)
+    and the terrain's padded box grid."""
     grid_box, grid_id = _terrain_grid(terrain, capacity.window, dtype)
     return dict(shared=fl.cell_shared, grid_box=grid_box, grid_id=grid_id)
 

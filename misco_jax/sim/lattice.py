@@ -58,8 +58,6 @@ class LatticeTables:
     pair_i: np.ndarray  # (P,) the unordered moving-cell pairs i < j: the robot's own pairs first,
     pair_j: np.ndarray  # (P,) then robot-object pairs, then the objects' pairs
     n_robot_pairs: int
-    object_shared: np.ndarray  # (P - Pr, 2, 4) corner k of i is a point of j (and of j in i), for the
-    # pairs after the robot's own (constant: objects are the task's)
 
     @property
     def n_edges(self) -> int:
@@ -194,12 +192,9 @@ def lattice_tables(spec: WorldSpec, capacity: Capacity) -> LatticeTables:
     order = np.concatenate([np.nonzero(robot_pair)[0], np.nonzero(~robot_pair & ~obj_pair)[0], np.nonzero(obj_pair)[0]])
     iu, ju = iu[order].astype(np.int32), ju[order].astype(np.int32)
     n_robot_pairs = int(robot_pair.sum())
-    oi, oj = iu[n_robot_pairs:], ju[n_robot_pairs:]
-    object_shared = np.stack([np.any(contact_v[oi][:, :, None] == contact_v[oj][:, None, :], axis=-1),
-                              np.any(contact_v[oj][:, :, None] == contact_v[oi][:, None, :], axis=-1)], axis=1)
     return LatticeTables(h, w, n_slots, n_robot_edges, ev, ex, term_edge, term_end, cell_v, cell_x,
                          np.array(items, np.int32), wave_edge, wave_end, wave_mate_v, wave_mate_x, wave_item,
-                         contact_v, contact_x, cell_object, iu, ju, n_robot_pairs, object_shared)
+                         contact_v, contact_x, cell_object, iu, ju, n_robot_pairs)
 
 
 def corner_extra(grid: np.ndarray) -> np.ndarray:
@@ -311,7 +306,6 @@ def fast_body_arrays(grid: np.ndarray, robot: ObjectTopology, arrays: dict, tabl
     unstable[np.ix_(lat_cell, lat_cell)] = arrays["unstable_pairs"][:n, :n]
     pr_ = tables.n_robot_pairs
     ri, rj = tables.pair_i[:pr_], tables.pair_j[:pr_]
-    pair_shared = np.stack([shared[ri, :, rj], shared[rj, :, ri]], axis=1)  # (Pr, 2, 4)
     c_extra = np.zeros((ccells, 4), bool)
     c_extra[:cr] = extra
     return dict(
@@ -319,8 +313,7 @@ def fast_body_arrays(grid: np.ndarray, robot: ObjectTopology, arrays: dict, tabl
         edge_live=live, edge_rest=rest, edge_stiffness=stiff, edge_actuators=act, end_extra=end_extra,
         term_w=term_w, wave_active=wave_active, wave_mate_extra=wave_mate_extra,
         cell_points=cell_points, cell_surface=cell_surface, cell_side_surface=cell_side, cell_object=cell_object,
-        cell_shared=shared, unstable_pairs=unstable, corner_extra=c_extra, pair_shared=pair_shared,
-        pair_unstable=unstable[ri, rj])
+        cell_shared=shared, corner_extra=c_extra, pair_unstable=unstable[ri, rj])
 
 
 def lattice_body(body, tables: LatticeTables, arrays: dict) -> FastBody:

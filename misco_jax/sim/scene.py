@@ -141,11 +141,9 @@ class FastBody:
     cell_side_surface: jnp.ndarray  # (Cd, 4) bool
     cell_object: jnp.ndarray  # (Cd,) int32
     cell_shared: jnp.ndarray  # (Cd, 4, Cd) bool
-    unstable_pairs: jnp.ndarray  # (Cr, Cr) bool in lattice cell order
     corner_extra: jnp.ndarray  # (Cd, 4) bool the cell's corner sits on its vertex's extra slot
-    pair_shared: jnp.ndarray  # (Pr, 2, 4) bool the robot's own pairs (lattice.py): corner k of i is a
-    # point of j, and of j in i
-    pair_unstable: jnp.ndarray  # (Pr,) bool the pair counts for the self-collision detector
+    pair_unstable: jnp.ndarray  # (Pr,) bool the robot's own pairs (lattice.py) that count for the
+    # self-collision detector
 
 
 @struct.dataclass
