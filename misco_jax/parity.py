@@ -77,13 +77,17 @@ def compare(ref, got: dict) -> dict:
     rp, gp = ref["robot_pos"], np.asarray(got["robot_pos"])
     n = min(len(rp), len(gp))
     h = min(n, _horizon(ref))
-    out = {"pos_short": _max_err(gp, rp, SHORT + 1), "vel_short": _max_err(got["robot_vel"], ref["robot_vel"], SHORT + 1),
+    out = {"pos_short": _max_err(gp, rp, SHORT + 1),
            "com_end": float(np.linalg.norm(gp[h - 1].mean(axis=-1) - rp[h - 1].mean(axis=-1))),
-           "below_plane": float(h < len(rp)),
-           "reward": float(abs(np.sum(got["reward"][: h - 1]) - np.sum(ref["reward"][: h - 1]))),
-           "length_match": float(len(got["reward"]) == len(ref["reward"])),
-           "obs_reset": _max_err(got["obs"][:1], ref["obs"][:1], 1),
-           "obs_short": _max_err(got["obs"][1:], ref["obs"][1:], SHORT)}
+           "below_plane": float(h < len(rp))}
+    if "robot_vel" in ref.files:
+        out["vel_short"] = _max_err(got["robot_vel"], ref["robot_vel"], SHORT + 1)
+    if "reward" in ref.files:  # some cases (free falls) record positions only
+        out["reward"] = float(abs(np.sum(got["reward"][: h - 1]) - np.sum(ref["reward"][: h - 1])))
+        out["length_match"] = float(len(got["reward"]) == len(ref["reward"]))
+    if "obs" in ref.files:
+        out["obs_reset"] = _max_err(got["obs"][:1], ref["obs"][:1], 1)
+        out["obs_short"] = _max_err(got["obs"][1:], ref["obs"][1:], SHORT)
     if "package_pos" in ref.files:
         out["pkg_short"] = _max_err(got.get("package_pos", np.zeros((0, 2, 0))), ref["package_pos"], SHORT + 1)
     names = _objects(ref)
