@@ -10,7 +10,8 @@ report gives max |dx| and max |dv| per task and over all states. A state is a ti
 some predicate that decides a contact pair or a clamp, divided by the voxel size (0.1), is below
 1e-12: a box-overlap test between moving cells or against the terrain cells of their window, the
 ground plane y < 0, or the global and rigid clamps' strain thresholds (times the rest length); cells
-that share a point overlap by construction and are not ties. Ties
+that share a point (also a mixed object's fixed and moving cells) overlap by construction and are
+not ties. Ties
 are reported as a share and left out of the maxima. Outside ties, a missed or extra contact pair or
 another chosen edge moves a point by about 1e-4 in one substep (a 1e4 penalty force), so
 dx <= 1e-12 also says the hit sets and edges agree. Results go to benchmarks/results/fast_vs_exact.json.
@@ -78,7 +79,9 @@ def _programs(task: str):
         t_lo, t_hi = terrain.cell_lo[state.layout], terrain.cell_hi[state.layout]
         tg = jnp.minimum(jnp.abs(lo[:, None] - t_hi[None]), jnp.abs(hi[:, None] - t_lo[None]))  # (Cd, Ct, 2)
         near = jnp.all((lo[:, None] <= t_hi[None] + 0.2) & (hi[:, None] >= t_lo[None] - 0.2), axis=-1)
-        m_ds = jnp.min(jnp.where((near & surf[:, None])[..., None], tg, jnp.inf))
+        # a mixed object's fixed cells share corners with its moving cells (BridgeWalker-v0's bridge)
+        joined = jnp.any(body.cell_points[:, :, None, None] == terrain.cell_ids[None, None], axis=(1, 3))
+        m_ds = jnp.min(jnp.where((near & surf[:, None] & ~joined)[..., None], tg, jnp.inf))
         m_ground = jnp.min(jnp.where(body.point_mobile, jnp.abs(pos[:, 1]), jnp.inf))
         a, b = body.edge_points[:, 0], body.edge_points[:, 1]
         length = jnp.sqrt(jnp.sum((pos[a] - pos[b]) ** 2, axis=-1))
