@@ -12,6 +12,7 @@ import jax
 import numpy as np
 
 from misco_jax.envs.tasks import TASKS
+from misco_jax.sim import PHYSICS
 from misco_jax.io import atomic_write_json
 from misco_jax.rl.config import PROTOCOLS, PPOConfig, PPOHyperparams
 from misco_jax.rl.controller import LoadedController, closed_loop_returns, export_controller, save_controller
@@ -54,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-interval", type=int, default=50)
     p.add_argument("--bootstrap-truncation", action="store_true",
                    help="bootstrap from the value at time limits instead of treating them as terminal")
-    p.add_argument("--physics", choices=("fast", "exact"), default="fast",
+    p.add_argument("--physics", choices=PHYSICS, default="fast",
                    help="the simulator: fast (default) or exact (EvoGym's float64 bits, slower)")
     p.add_argument("--json", action="store_true", help="print the results list as the last line of stdout")
     p.add_argument("--no-progress", action="store_true")

@@ -134,7 +134,8 @@ def summarize(rows: list[dict], targets: dict, excluded: dict | None = None) -> 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m misco_jax.parity", description=__doc__.split("\n\n")[0])
     ap.add_argument("dirs", nargs="+", help="folders of recorded cases (.npz), or case files")
-    ap.add_argument("--physics", choices=("exact", "fast"), default="exact")
+    from misco_jax.sim import PHYSICS
+    ap.add_argument("--physics", choices=PHYSICS, default="exact")
     ap.add_argument("--level", choices=sorted(LEVELS), default=None,
                     help="targets to hold (default: strict for exact physics, fast for fast)")
     ap.add_argument("--only", default=None, help="only cases whose file name contains this text")

@@ -22,6 +22,7 @@ from misco_jax.algorithms.eda import GROUPS
 from misco_jax.envs.tasks import ALIASES, TASKS
 from misco_jax.io import atomic_write_bytes, atomic_write_json
 from misco_jax.rl.config import PPOConfig
+from misco_jax.sim import PHYSICS
 from misco_jax.rl.controller import LoadedController, actor_action, load_controller, save_controller
 
 PRESETS = {
@@ -107,7 +108,7 @@ def build_config(algo: str, tasks: str, preset: str, generations=None, physics: 
 
 
 def add_physics_flag(parser) -> None:
-    parser.add_argument("--physics", choices=("fast", "exact"), default=None,
+    parser.add_argument("--physics", choices=PHYSICS, default=None,
                         help="the simulator PPO trains in: fast (default for a new run) or exact (EvoGym's float64 "
                              "bits, slower); --resume keeps the run's own (exact for runs from before this flag)")
 

@@ -13,16 +13,13 @@ from misco_jax.envs import observations as ob
 from misco_jax.envs.compat import box
 from misco_jax.envs.tasks import INSTABILITY_PENALTY, Snapshot, TaskSpec, catcher_layout, get_task
 from misco_jax.sim.numerics import mul, with_x64
-from misco_jax.sim import fast, physics
+from misco_jax.sim import PHYSICS, fast, physics
 from misco_jax.sim.physics import SimState
 from misco_jax.sim.lattice import LatticeTables, lattice_body, lattice_tables
 from misco_jax.sim.scene import Capacity, SimBody, Terrain, build_terrain, compile_body_arrays
 
 ACTION_LOW, ACTION_HIGH = 0.6, 1.6
 PRECISIONS = {"float64": jnp.float64, "float32": jnp.float32}
-# the two evaluations of one model (DEVELOPERS.md, "Two physics"): `exact` reproduces EvoGym 2.0.0's
-# float64 bits, `fast` computes the same equations, constants and contact pairs in any float order
-PHYSICS = ("exact", "fast")
 
 
 @struct.dataclass

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from misco_jax.sim import PHYSICS
 from misco_jax.sim.numerics import with_x64
 
 PROTOCOLS = ("max_eval", "final")
@@ -99,8 +100,8 @@ class PPOConfig:
                              f"num_envs * num_steps = {batch} transitions")
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"PPOConfig.protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
-        if self.physics not in ("fast", "exact"):
-            raise ValueError(f"PPOConfig.physics must be 'fast' or 'exact', got {self.physics!r}")
+        if self.physics not in PHYSICS:
+            raise ValueError(f"PPOConfig.physics must be one of {PHYSICS}, got {self.physics!r}")
         sizes = tuple(self.hidden_sizes)
         if not sizes or any(not isinstance(h, (int, np.integer)) or h <= 0 for h in sizes):
             raise ValueError(f"PPOConfig.hidden_sizes must be positive integers, got {self.hidden_sizes!r}")
