@@ -1,4 +1,5 @@
 """Shared helpers for the benchmarks: naming the machine and merging results into JSON files."""
+
 from __future__ import annotations
 
 import json
@@ -16,6 +17,7 @@ def machine_name() -> str:
     """A short description of this machine: CPU model and core count, or the accelerator."""
     try:
         import jax
+
         dev = jax.devices()[0]
         if dev.platform != "cpu":
             return f"{dev.device_kind} ({dev.platform})"
@@ -37,10 +39,12 @@ def commit() -> str:
     """The checked-out commit (with '+dirty' when the tree has uncommitted changes), or 'unknown'."""
     here = os.path.dirname(os.path.abspath(__file__))
     try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True,
-                             check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                               capture_output=True, text=True).stdout.strip()
+        rev = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=here, capture_output=True, text=True
+        ).stdout.strip()
         return rev + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"

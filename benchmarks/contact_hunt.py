@@ -11,9 +11,11 @@ For every substep the script records what contact needed (`misco_jax.sim.physics
 directed cell pairs, corner hits and the widest cell box in voxels) against what the contact narrow
 phase holds: one chunk of `Capacity.pairs` pairs and `contacts` hits (a substep past it runs more
 chunks, with the same results), and the terrain window (a cell box spanning more than `window - 2`
-voxels would raise `info["contact_overflow"]`; nothing else can). It also replays every body with `misco_jax.replay` (which stops at
+voxels would raise `info["contact_overflow"]`; nothing else can). It also replays every body with
+`misco_jax.replay` (which stops at
 EvoGym's termination) and counts the replays that raise: there must be none. With --json the last
 line is one JSON object; rows are merged into benchmarks/results/contact_hunt.json."""
+
 from __future__ import annotations
 
 import argparse
@@ -66,19 +68,26 @@ def demand_program(env):
                     past_chunk=stats["past_chunk"] + (live & ((pairs > cap.pairs) | (hits > cap.contacts))),
                     past_window=stats["past_window"] + (live & (span > cap.window - 2)),
                     overflow=stats["overflow"] | (live & overflow),
-                    substeps=stats["substeps"] + live)
+                    substeps=stats["substeps"] + live,
+                )
                 keep = aborted | unstable
                 st = jax.tree.map(lambda o, n: jnp.where(keep, o, n), st, new)
                 return (st, keep, stats), None
 
-            (sim2, aborted, stats), _ = jax.lax.scan(sub, (sim, jnp.array(False), stats), None,
-                                                     length=physics.SUBSTEPS)
+            (sim2, aborted, stats), _ = jax.lax.scan(sub, (sim, jnp.array(False), stats), None, length=physics.SUBSTEPS)
             sim2 = jax.tree.map(lambda o, n: jnp.where(aborted, o, n), sim, sim2)
             return (sim2, stats), None
 
         zero = jnp.int32(0)
-        stats = dict(pairs=zero, hits=zero, span=zero, past_chunk=zero, past_window=zero,
-                     overflow=jnp.array(False), substeps=zero)
+        stats = dict(
+            pairs=zero,
+            hits=zero,
+            span=zero,
+            past_chunk=zero,
+            past_window=zero,
+            overflow=jnp.array(False),
+            substeps=zero,
+        )
         (_, stats), _ = jax.lax.scan(env_step, (state.sim, stats), actions)
         return stats
 
@@ -88,15 +97,18 @@ def demand_program(env):
 def fast_program(env):
     """Per body, in the fast physics: whether any env step raised the window flag or aborted, and
     whether every state stayed finite (its contact has no buffer: the chunks loop until done)."""
+
     def one_body(params, actions):
         _, state = env.reset_to_layout(0, params)
 
         def step(carry, action):
             st, flags = carry
             _, st, _, _, info = env.step_no_reset(st, action, params)
-            flags = dict(overflow=flags["overflow"] | info["contact_overflow"],
-                         unstable=flags["unstable"] + info["unstable"],
-                         finite=flags["finite"] & jnp.all(jnp.isfinite(st.sim.pos)))
+            flags = dict(
+                overflow=flags["overflow"] | info["contact_overflow"],
+                unstable=flags["unstable"] + info["unstable"],
+                finite=flags["finite"] & jnp.all(jnp.isfinite(st.sim.pos)),
+            )
             return (st, flags), None
 
         flags = dict(overflow=jnp.array(False), unstable=jnp.int32(0), finite=jnp.array(True))
@@ -120,20 +132,36 @@ def hunt(task: str, bodies, actions, physics_name: str = "exact") -> dict:
     if physics_name == "fast":
         with jax.enable_x64(True):
             flags = jax.tree.map(np.asarray, fast_program(env)(params, jnp.asarray(padded)))
-        return {"task": task, "physics": "fast", "bodies": len(bodies), "steps": int(actions[0].shape[0]),
-                "overflow": int(flags["overflow"].sum()), "unstable_steps": int(flags["unstable"].sum()),
-                "non_finite": int((~flags["finite"]).sum()), "replay_raised": len(raised), "raised": raised[:5]}
+        return {
+            "task": task,
+            "physics": "fast",
+            "bodies": len(bodies),
+            "steps": int(actions[0].shape[0]),
+            "overflow": int(flags["overflow"].sum()),
+            "unstable_steps": int(flags["unstable"].sum()),
+            "non_finite": int((~flags["finite"]).sum()),
+            "replay_raised": len(raised),
+            "raised": raised[:5],
+        }
     with jax.enable_x64(True):
         stats = jax.tree.map(np.asarray, demand_program(env)(params, jnp.asarray(padded)))
     cap = env.capacity
-    return {"task": task, "physics": "exact", "bodies": len(bodies), "steps": int(actions[0].shape[0]),
-            "substeps": int(stats["substeps"].sum()),
-            "max_pairs": int(stats["pairs"].max()), "max_hits": int(stats["hits"].max()),
-            "max_span": int(stats["span"].max()),
-            "substeps_past_one_chunk": int(stats["past_chunk"].sum()),
-            "substeps_past_window": int(stats["past_window"].sum()),
-            "overflow": int(stats["overflow"].sum()), "replay_raised": len(raised), "raised": raised[:5],
-            "capacity": {"pairs": cap.pairs, "contacts": cap.contacts, "window": cap.window}}
+    return {
+        "task": task,
+        "physics": "exact",
+        "bodies": len(bodies),
+        "steps": int(actions[0].shape[0]),
+        "substeps": int(stats["substeps"].sum()),
+        "max_pairs": int(stats["pairs"].max()),
+        "max_hits": int(stats["hits"].max()),
+        "max_span": int(stats["span"].max()),
+        "substeps_past_one_chunk": int(stats["past_chunk"].sum()),
+        "substeps_past_window": int(stats["past_window"].sum()),
+        "overflow": int(stats["overflow"].sum()),
+        "replay_raised": len(raised),
+        "raised": raised[:5],
+        "capacity": {"pairs": cap.pairs, "contacts": cap.contacts, "window": cap.window},
+    }
 
 
 def main(argv=None) -> dict:
@@ -143,8 +171,12 @@ def main(argv=None) -> dict:
     ap.add_argument("--tasks", nargs="*", default=list(misco_jax.TASKS))
     ap.add_argument("--steps", type=int, default=None, help="env steps per body (default: the task's max_steps)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--physics", choices=("exact", "fast"), default="exact",
-                    help="exact: every substep's contact demand too; fast: the fast physics' flags and replays")
+    ap.add_argument(
+        "--physics",
+        choices=("exact", "fast"),
+        default="exact",
+        help="exact: every substep's contact demand too; fast: the fast physics' flags and replays",
+    )
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--no-record", action="store_true")
     args = ap.parse_args(argv)
@@ -167,38 +199,59 @@ def main(argv=None) -> dict:
         row = hunt(task, bodies, actions, args.physics)
         rows.append(row)
         if args.physics == "fast":
-            print(f"{task:18s} bodies {row['bodies']:3d}  overflow {row['overflow']}  unstable steps "
-                  f"{row['unstable_steps']}  non-finite {row['non_finite']}  replay raised {row['replay_raised']}",
-                  flush=True)
+            print(
+                f"{task:18s} bodies {row['bodies']:3d}  overflow {row['overflow']}  unstable steps "
+                f"{row['unstable_steps']}  non-finite {row['non_finite']}  replay raised {row['replay_raised']}",
+                flush=True,
+            )
             for msg in row["raised"]:
                 print("   ", msg)
             continue
-        print(f"{task:18s} bodies {row['bodies']:3d}  substeps {row['substeps']:9d}  max pairs {row['max_pairs']:4d}  "
-              f"hits {row['max_hits']:4d}  span {row['max_span']}  past one chunk {row['substeps_past_one_chunk']:6d}  "
-              f"past window {row['substeps_past_window']}  overflow {row['overflow']}  replay raised {row['replay_raised']}",
-              flush=True)
+        print(
+            f"{task:18s} bodies {row['bodies']:3d}  substeps {row['substeps']:9d}  max pairs {row['max_pairs']:4d}  "
+            f"hits {row['max_hits']:4d}  span {row['max_span']}  past one chunk {row['substeps_past_one_chunk']:6d}  "
+            f"past window {row['substeps_past_window']}  overflow {row['overflow']}  "
+            f"replay raised {row['replay_raised']}",
+            flush=True,
+        )
         for msg in row["raised"]:
             print("   ", msg)
     if args.physics == "fast":
-        summary = {"physics": "fast", "bodies": sum(r["bodies"] for r in rows), "tasks": len(rows), "seed": args.seed,
-                   "overflow": sum(r["overflow"] for r in rows), "non_finite": sum(r["non_finite"] for r in rows),
-                   "unstable_steps": sum(r["unstable_steps"] for r in rows),
-                   "replay_raised": sum(r["replay_raised"] for r in rows),
-                   "seconds": round(time.perf_counter() - t0, 1), "machine": machine_name(), "commit": commit(),
-                   "rows": rows}
+        summary = {
+            "physics": "fast",
+            "bodies": sum(r["bodies"] for r in rows),
+            "tasks": len(rows),
+            "seed": args.seed,
+            "overflow": sum(r["overflow"] for r in rows),
+            "non_finite": sum(r["non_finite"] for r in rows),
+            "unstable_steps": sum(r["unstable_steps"] for r in rows),
+            "replay_raised": sum(r["replay_raised"] for r in rows),
+            "seconds": round(time.perf_counter() - t0, 1),
+            "machine": machine_name(),
+            "commit": commit(),
+            "rows": rows,
+        }
         if not args.no_record:
             write_result("contact_hunt", summary, ("machine", "bodies", "seed", "physics"))
         if args.json:
             print(json.dumps(summary))
         return summary
-    summary = {"bodies": sum(r["bodies"] for r in rows), "tasks": len(rows), "seed": args.seed,
-               "substeps": sum(r["substeps"] for r in rows),
-               "substeps_past_one_chunk": sum(r["substeps_past_one_chunk"] for r in rows),
-               "substeps_past_window": sum(r["substeps_past_window"] for r in rows),
-               "overflow": sum(r["overflow"] for r in rows), "replay_raised": sum(r["replay_raised"] for r in rows),
-               "max_pairs": max(r["max_pairs"] for r in rows), "max_hits": max(r["max_hits"] for r in rows),
-               "max_span": max(r["max_span"] for r in rows), "seconds": round(time.perf_counter() - t0, 1),
-               "machine": machine_name(), "rows": rows}
+    summary = {
+        "bodies": sum(r["bodies"] for r in rows),
+        "tasks": len(rows),
+        "seed": args.seed,
+        "substeps": sum(r["substeps"] for r in rows),
+        "substeps_past_one_chunk": sum(r["substeps_past_one_chunk"] for r in rows),
+        "substeps_past_window": sum(r["substeps_past_window"] for r in rows),
+        "overflow": sum(r["overflow"] for r in rows),
+        "replay_raised": sum(r["replay_raised"] for r in rows),
+        "max_pairs": max(r["max_pairs"] for r in rows),
+        "max_hits": max(r["max_hits"] for r in rows),
+        "max_span": max(r["max_span"] for r in rows),
+        "seconds": round(time.perf_counter() - t0, 1),
+        "machine": machine_name(),
+        "rows": rows,
+    }
     if not args.no_record:
         write_result("contact_hunt", summary, ("machine", "bodies", "seed"))
     if args.json:

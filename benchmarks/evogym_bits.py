@@ -1,7 +1,10 @@
 """Bit-for-bit comparison with the real EvoGym 2.0.0 (development only: needs EvoGym, DEVELOPERS.md).
 
-    python benchmarks/evogym_bits.py ../shared/reference/evogym-trajectories ../shared/reference/evogym-trajectories-suite
+    python benchmarks/evogym_bits.py FOLDER [FOLDER ...]
         [--steps 200] [--json benchmarks/results/evogym_bits.json]
+
+A FOLDER holds recorded cases (*.npz): tests/data/parity and tests/data/parity_suite ship trimmed ones,
+the full recorded sets are not shipped (see CONTRIBUTING.md).
 
 For every case (a recorded run: task, body, actions, and the package offset or goals EvoGym drew) it runs
 EvoGym in a fresh interpreter and reads its own float64 positions after every step (the C++
@@ -9,6 +12,7 @@ EvoGym in a fresh interpreter and reads its own float64 positions after every st
 `misco_jax.replay` and reports the first step at which any coordinate of the robot or of a moving
 object differs in any bit. `first_difference` is null where every step agrees. The `drop` cases are
 left out: their start is not a task's."""
+
 from __future__ import annotations
 
 import argparse
@@ -75,7 +79,7 @@ def compare(case: str, evo: str) -> dict:
     starts = np.concatenate([[0], np.cumsum(r["counts"])])
     first = None
     for i, name in enumerate(r["names"]):
-        theirs = pos[:, :, starts[i]:starts[i + 1]]
+        theirs = pos[:, :, starts[i] : starts[i + 1]]
         if str(name) not in mine:
             if np.any(theirs != theirs[:1]):
                 return {"error": f"object {name} moves in EvoGym but replay does not return it"}
@@ -99,21 +103,29 @@ def main(argv=None) -> None:
     if a.record:
         record(a.record[0], int(a.record[1]), a.record[2])
         return
-    cases = sorted(f for d in a.folders for f in glob.glob(os.path.join(d, "*.npz"))
-                   if not os.path.basename(f).startswith("drop__"))
+    cases = sorted(
+        f
+        for d in a.folders
+        for f in glob.glob(os.path.join(d, "*.npz"))
+        if not os.path.basename(f).startswith("drop__")
+    )
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for f in cases:
             evo = os.path.join(tmp, "evo.npz")
-            subprocess.run([sys.executable, __file__, "x", "--record", f, str(a.steps), evo], check=True,
-                           stdout=subprocess.DEVNULL)
+            subprocess.run(
+                [sys.executable, __file__, "x", "--record", f, str(a.steps), evo], check=True, stdout=subprocess.DEVNULL
+            )
             row = {"case": os.path.basename(f)[:-4], **compare(f, evo)}
             rows.append(row)
             print(json.dumps(row), flush=True)
     ok = [r for r in rows if "error" not in r]
-    summary = {"cases": len(rows), "errors": len(rows) - len(ok),
-               "bit_identical": sum(r["first_difference"] is None for r in ok),
-               "steps_compared": sum(r["steps"] for r in ok)}
+    summary = {
+        "cases": len(rows),
+        "errors": len(rows) - len(ok),
+        "bit_identical": sum(r["first_difference"] is None for r in ok),
+        "steps_compared": sum(r["steps"] for r in ok),
+    }
     print(json.dumps(summary))
     if a.json:
         tmp = a.json + ".tmp"

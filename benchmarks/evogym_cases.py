@@ -1,22 +1,25 @@
-"""Record new EvoGym reference runs, with bodies the shared cases do not have, for an independent
-parity check (development only: needs the real EvoGym, DEVELOPERS.md has the build recipe).
+"""Record new EvoGym reference runs, with bodies the recorded cases do not have, for an independent
+parity check (development only: needs the real EvoGym, CONTRIBUTING.md has the build recipe).
 
     python benchmarks/evogym_cases.py OUT_DIR --seed 7 --per-task 2
-    python ../shared/tools/parity.py OUT_DIR --strict
+    python -m misco_jax.parity OUT_DIR --level strict
 
-Writes OUT_DIR/TASK__rSEED_K__MODE.npz in the format of `../shared/reference/evogym-trajectories*/`
-(their READMEs): the body, the actions, the robot's positions after reset and after every step and its
-velocities and observations over the first 50 steps, every step's reward and termination flag, every
-non-robot object whose points moved (`object_names`, `object_pos__NAME`, `package_pos`), Catcher-v0's
-drawn `package_offset` and BidirectionalWalker-v0's drawn `goals`. Bodies come from EvoGym's own
-`sample_robot` under seed `1000 * --seed + k` (Python's and numpy's) for the k-th body (the same k-th body in every task;
-a seed the shared cases did not use gives bodies you do not have); actions are `sine` (1.1 + 0.5 sin(2
+Writes OUT_DIR/TASK__rSEED_K__MODE.npz in the format of the recorded EvoGym runs (trimmed ones in
+tests/data/parity*; the full recorded sets are not shipped, see CONTRIBUTING.md): the body, the
+actions, the robot's positions after reset and after every step and its velocities and observations
+over the first 50 steps, every step's reward and termination flag, every non-robot object whose points
+moved (`object_names`, `object_pos__NAME`, `package_pos`), Catcher-v0's drawn `package_offset` and
+BidirectionalWalker-v0's drawn `goals`. Bodies come from EvoGym's own
+`sample_robot` under seed `1000 * --seed + k` (Python's and numpy's) for the k-th body (the same k-th
+body in every task;
+a seed the recorded cases did not use gives bodies you do not have); actions are `sine` (1.1 + 0.5 sin(2
 pi t / P + phase), P drawn in [10, 40] steps) or `hold` (uniform in [0.6, 1.6], each held for 5 steps),
-clipped to [0.6, 1.6]. Each case runs in a fresh interpreter, as the shared ones did (EvoGym's tasks
+clipped to [0.6, 1.6]. Each case runs in a fresh interpreter, as the recorded ones did (EvoGym's tasks
 draw from Python's global `random` at reset).
 `--check CASE.npz` instead re-records a case from its own body and actions and reports the largest
 difference (0 for a faithful recorder).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,6 +32,7 @@ import tempfile
 import numpy as np
 
 SHORT = 50  # velocities and observations are kept for the first 50 steps, as in the shared cases
+
 
 def _actions(mode: str, n_act: int, steps: int, rng: np.random.Generator) -> np.ndarray:
     if mode == "sine":
@@ -87,12 +91,19 @@ def record(task: str, body: np.ndarray, actions: np.ndarray | None, seed: int, m
         terminated.append(term)
         if term or trunc:
             break
-    case = dict(task=np.array(task), body=np.asarray(body, np.int8), mode=np.array(mode), seed=np.array(seed),
-                actions=np.asarray(actions[: len(rewards)], np.float64),
-                actuator_indices=np.asarray(sim.get_actuator_indices("robot"), np.int32),
-                robot_pos=np.stack(robot_pos).astype(np.float32), robot_vel=np.stack(robot_vel).astype(np.float32),
-                obs=np.stack(obs_list).astype(np.float32), reward=np.asarray(rewards, np.float64),
-                terminated=np.asarray(terminated, bool))
+    case = dict(
+        task=np.array(task),
+        body=np.asarray(body, np.int8),
+        mode=np.array(mode),
+        seed=np.array(seed),
+        actions=np.asarray(actions[: len(rewards)], np.float64),
+        actuator_indices=np.asarray(sim.get_actuator_indices("robot"), np.int32),
+        robot_pos=np.stack(robot_pos).astype(np.float32),
+        robot_vel=np.stack(robot_vel).astype(np.float32),
+        obs=np.stack(obs_list).astype(np.float32),
+        reward=np.asarray(rewards, np.float64),
+        terminated=np.asarray(terminated, bool),
+    )
     moved = [n for n in sorted(names) if np.any(np.stack(objects[n]) != objects[n][0])]
     if moved:
         case["object_names"] = np.array(moved)
@@ -113,6 +124,7 @@ def _sample_body(seed: int) -> np.ndarray:
     import random
 
     from evogym import sample_robot
+
     random.seed(seed)  # sample_robot draws from both Python's and numpy's global generators
     np.random.seed(seed)
     body, _ = sample_robot((5, 5))
@@ -147,18 +159,30 @@ def main(argv=None) -> None:
             _run([str(ref["task"]), str(int(ref["seed"])), str(ref["mode"]), out, a.check])
             got = dict(np.load(out))
         common = [k for k in ref.files if k in got]
-        worst = {k: float(np.max(np.abs(got[k].astype(np.float64) - ref[k].astype(np.float64))))
-                 for k in common if ref[k].dtype.kind == "f" and got[k].shape == ref[k].shape}
+        worst = {
+            k: float(np.max(np.abs(got[k].astype(np.float64) - ref[k].astype(np.float64))))
+            for k in common
+            if ref[k].dtype.kind == "f" and got[k].shape == ref[k].shape
+        }
         equal = {k: bool(np.array_equal(got[k], ref[k])) for k in common if ref[k].dtype.kind != "f"}
         shapes = {k: (got[k].shape, ref[k].shape) for k in common if got[k].shape != ref[k].shape}
-        print(json.dumps({"max_abs_diff": worst, "equal": equal,
-                          "shape_mismatch": {k: str(v) for k, v in shapes.items()},
-                          "missing": [k for k in ref.files if k not in got]}, indent=1))
+        print(
+            json.dumps(
+                {
+                    "max_abs_diff": worst,
+                    "equal": equal,
+                    "shape_mismatch": {k: str(v) for k, v in shapes.items()},
+                    "missing": [k for k in ref.files if k not in got],
+                },
+                indent=1,
+            )
+        )
         return
     if not a.out:
         ap.error("give OUT_DIR (or --check CASE.npz)")
     if a.tasks == "all":
         import misco_jax
+
         tasks = sorted(misco_jax.TASKS)
     else:
         tasks = a.tasks.split(",")
@@ -175,8 +199,9 @@ def main(argv=None) -> None:
 
 def _run(child_args: list[str]) -> None:
     """A case in a fresh interpreter (EvoGym's tasks draw from Python's global `random`)."""
-    proc = subprocess.run([sys.executable, os.path.abspath(__file__), "--child", *child_args],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [sys.executable, os.path.abspath(__file__), "--child", *child_args], capture_output=True, text=True
+    )
     if proc.returncode:
         raise SystemExit(f"recording {child_args[:3]} failed:\n{proc.stderr[-3000:]}")
 

@@ -16,6 +16,7 @@ are reported as a share and left out of the maxima. Outside ties, a missed or ex
 another chosen edge moves a point by about 1e-4 in one substep (a 1e4 penalty force), so
 dx <= 1e-12 also says the hit sets and edges agree. Results go to benchmarks/results/fast_vs_exact.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -47,6 +48,7 @@ def exact_states(env, params, actions, layout):
     def keep(st, a):
         st = env.step_no_reset(st, a, params)[1]
         return st, st
+
     return jax.lax.scan(keep, state, actions)[1]
 
 
@@ -54,8 +56,9 @@ def substep_pair(env, state, action, params):
     """One substep from `state` in each physics: (exact's SimState, fast's SimState)."""
     targets = physics.actuation_targets(action, params.body)
     ex, _, _ = physics.substep(state.sim, targets, params.body, params.terrain, state.layout, env.capacity)
-    fa, _, _ = fast.env_substeps(state.sim, action, params.body, params.terrain, state.layout, env.lattice,
-                                 env.capacity, substeps=1)
+    fa, _, _ = fast.env_substeps(
+        state.sim, action, params.body, params.terrain, state.layout, env.lattice, env.capacity, substeps=1
+    )
     return ex, fa
 
 
@@ -131,6 +134,7 @@ def main(argv=None) -> dict:
             layout = int(env.draw_layout(jax.random.PRNGKey(0)))
             if "package_offset" in ref.files:
                 from misco_jax.envs.env import layout_for_offset
+
                 layout = layout_for_offset(env, ref["package_offset"])
             with jax.enable_x64(True):
                 traj = states(params, jnp.asarray(padded), layout)
@@ -146,22 +150,40 @@ def main(argv=None) -> dict:
             dvs += list(dv[~tie])
         n_states += len(cases) * a.states_per_case
         n_ties += ties
-        per_task[task] = {"states": len(cases) * a.states_per_case, "ties": ties,
-                          "max_dx": float(max(dxs, default=0.0)), "max_dv": float(max(dvs, default=0.0)),
-                          "met": bool(max(dxs, default=0.0) <= DX and max(dvs, default=0.0) <= DV)}
+        per_task[task] = {
+            "states": len(cases) * a.states_per_case,
+            "ties": ties,
+            "max_dx": float(max(dxs, default=0.0)),
+            "max_dv": float(max(dvs, default=0.0)),
+            "met": bool(max(dxs, default=0.0) <= DX and max(dvs, default=0.0) <= DV),
+        }
         all_dx += dxs
         all_dv += dvs
         r = per_task[task]
-        print(f"{task:24s} states {r['states']:4d} ties {ties:3d} max dx {r['max_dx']:.2e} max dv {r['max_dv']:.2e}"
-              f" {'met' if r['met'] else 'MISSED'}", flush=True)
-    row = {"check": "5a one substep", "dirs": a.dirs, "states": n_states, "tie_share": n_ties / max(n_states, 1),
-           "max_dx": float(max(all_dx, default=0.0)), "max_dv": float(max(all_dv, default=0.0)),
-           "targets": {"dx": DX, "dv": DV}, "per_task": per_task,
-           "met": all(r["met"] for r in per_task.values()), "seconds": time.time() - t0,
-           "machine": machine_name(), "commit": commit(),
-           "command": " ".join(["python", "benchmarks/fast_vs_exact.py"] + list(argv or sys.argv[1:]))}
-    print(f"{n_states} states, {n_ties} ties ({100 * row['tie_share']:.1f} %), max dx {row['max_dx']:.2e}, "
-          f"max dv {row['max_dv']:.2e}: {'met' if row['met'] else 'MISSED'}")
+        print(
+            f"{task:24s} states {r['states']:4d} ties {ties:3d} max dx {r['max_dx']:.2e} max dv {r['max_dv']:.2e}"
+            f" {'met' if r['met'] else 'MISSED'}",
+            flush=True,
+        )
+    row = {
+        "check": "5a one substep",
+        "dirs": a.dirs,
+        "states": n_states,
+        "tie_share": n_ties / max(n_states, 1),
+        "max_dx": float(max(all_dx, default=0.0)),
+        "max_dv": float(max(all_dv, default=0.0)),
+        "targets": {"dx": DX, "dv": DV},
+        "per_task": per_task,
+        "met": all(r["met"] for r in per_task.values()),
+        "seconds": time.time() - t0,
+        "machine": machine_name(),
+        "commit": commit(),
+        "command": " ".join(["python", "benchmarks/fast_vs_exact.py"] + list(argv or sys.argv[1:])),
+    }
+    print(
+        f"{n_states} states, {n_ties} ties ({100 * row['tie_share']:.1f} %), max dx {row['max_dx']:.2e}, "
+        f"max dv {row['max_dv']:.2e}: {'met' if row['met'] else 'MISSED'}"
+    )
     if not a.no_record:
         write_result("fast_vs_exact", row, key=("check", "machine"))
     return row

@@ -3,11 +3,12 @@
 MISCO's fitness comes from that trainer, not from stable-baselines3, and the two differ in ways that
 change learning speed (SB3 normalises advantages per minibatch and initialises the action head with
 gain 0.01; a2c-ppo-acktr normalises over the whole rollout and uses gain 1). This re-implementation
-follows misco-reference.md §3 line by line so that misco-jax's learning curves can be compared with
+follows docs/evogym.md#ppo-fitness line by line so that misco-jax's learning curves can be compared with
 the trainer the paper used, on the real EvoGym (`--sim evogym`) or on misco-jax's simulator driven
 step by step from Python (`--sim misco`), which separates simulator effects from PPO effects.
 
 Needs torch (and `evogym` for `--sim evogym`); neither is a project dependency."""
+
 from __future__ import annotations
 
 import json
@@ -32,7 +33,7 @@ class RunningMeanStd:
     def update(self, x):
         bm, bv, n = x.mean(axis=0), x.var(axis=0), x.shape[0]
         delta, total = bm - self.mean, self.count + n
-        m2 = self.var * self.count + bv * n + delta ** 2 * self.count * n / total
+        m2 = self.var * self.count + bv * n + delta**2 * self.count * n / total
         self.mean, self.var, self.count = self.mean + delta * n / total, m2 / total, total
 
 
@@ -58,6 +59,7 @@ class MiscoEnv:
 
     def __init__(self, task, body):
         import jax
+
         jax.config.update("jax_enable_x64", True)
         import jax.numpy as jnp
         from misco_jax.envs.env import make
@@ -172,13 +174,15 @@ def train(task, body, updates, seed, sim="evogym", eval_interval=50):
             returns[s] = gae + values[s]
         adv = returns - values[:-1]
         adv = (adv - adv.mean()) / (adv.std() + 1e-5)
-        flat = [t.reshape(NUM_STEPS * NUM_ENVS, *t.shape[2:]) for t in
-                (torch.stack(b_obs), torch.stack(b_act), torch.stack(b_logp), values[:-1], returns, adv)]
+        flat = [
+            t.reshape(NUM_STEPS * NUM_ENVS, *t.shape[2:])
+            for t in (torch.stack(b_obs), torch.stack(b_act), torch.stack(b_logp), values[:-1], returns, adv)
+        ]
         mb = NUM_STEPS * NUM_ENVS // MINIBATCHES
         for _ in range(EPOCHS):
             perm = torch.randperm(NUM_STEPS * NUM_ENVS)
             for k in range(MINIBATCHES):
-                idx = perm[k * mb:(k + 1) * mb]
+                idx = perm[k * mb : (k + 1) * mb]
                 o, a, old_logp, old_v, rt, ad = (t[idx] for t in flat)
                 mean, v = policy(o)
                 dist = torch.distributions.Normal(mean, policy.logstd.exp())
@@ -193,8 +197,9 @@ def train(task, body, updates, seed, sim="evogym", eval_interval=50):
                 opt.step()
         if episodes > 1 and j % eval_interval == 0:
             evals.append((j, _evaluate(policy, eval_env, ob_rms)))
-            print(f"update {j}: eval {evals[-1][1]:.3f} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr,
-                  flush=True)
+            print(
+                f"update {j}: eval {evals[-1][1]:.3f} ({time.perf_counter() - t0:.0f} s)", file=sys.stderr, flush=True
+            )
     return evals
 
 
@@ -221,18 +226,29 @@ def main(argv=None):
     p.add_argument("--updates", type=int, default=151)
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--sim", choices=("evogym", "misco"), default="evogym")
-    p.add_argument("--eval-interval", type=int, default=50,
-                   help="evaluate every N updates; max_eval is still taken at MISCO's points (j %% 50 == 0)")
+    p.add_argument(
+        "--eval-interval",
+        type=int,
+        default=50,
+        help="evaluate every N updates; max_eval is still taken at MISCO's points (j %% 50 == 0)",
+    )
     args = p.parse_args(argv)
     from benchmarks.common import machine_name, write_result
 
     body = json.loads(args.body)
     t0 = time.perf_counter()
     evals = train(args.task, body, args.updates, args.seed, args.sim, args.eval_interval)
-    row = {"machine": machine_name(), "trainer": f"ikostrikov-torch+{args.sim}", "task": args.task, "body": body,
-           "seed": args.seed, "updates": args.updates, "eval_returns": evals,
-           "max_eval": max((r for j, r in evals if j % 50 == 0), default=None),
-           "wall_s": time.perf_counter() - t0}
+    row = {
+        "machine": machine_name(),
+        "trainer": f"ikostrikov-torch+{args.sim}",
+        "task": args.task,
+        "body": body,
+        "seed": args.seed,
+        "updates": args.updates,
+        "eval_returns": evals,
+        "max_eval": max((r for j, r in evals if j % 50 == 0), default=None),
+        "wall_s": time.perf_counter() - t0,
+    }
     write_result("ppo_learning", row, ("trainer", "task", "body", "seed", "updates"))
     print(json.dumps(row))
     return row

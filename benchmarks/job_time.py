@@ -8,6 +8,7 @@ folder, or into --out. The row written to benchmarks/results/job_time.json holds
 CPU time of the job, and each run's evaluation count and best fitness per task, read back from its
 run directory (so a job that did not write its artefacts fails here), the best fitness of each
 generation, and the output lines that contain "warning" (any case) or "Failed to import"."""
+
 from __future__ import annotations
 
 import argparse
@@ -25,15 +26,34 @@ from benchmarks.common import machine_name, write_result  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SWEEP_ALGOS = "misco-a,misco-b,ga,bo,cppn-neat,robogan,morphvae"
-ARTEFACTS = ("config.json", "evaluations.jsonl", "pool.npz", "plots/best_fitness.png", "plots/cfta.png",
-             "plots/kde.png")
+ARTEFACTS = (
+    "config.json",
+    "evaluations.jsonl",
+    "pool.npz",
+    "plots/best_fitness.png",
+    "plots/cfta.png",
+    "plots/kde.png",
+)
 
 
 def command(job: str, out: str) -> list[str]:
     if job == "run":
         return [sys.executable, "-m", "experiments.run", "--out", os.path.join(out, "smoke")]
-    return [sys.executable, "-m", "experiments.sweep", "--algos", SWEEP_ALGOS, "--groups", "g1", "--seeds", "0",
-            "--preset", "smoke", "--out", out]
+    return [
+        sys.executable,
+        "-m",
+        "experiments.sweep",
+        "--algos",
+        SWEEP_ALGOS,
+        "--groups",
+        "g1",
+        "--seeds",
+        "0",
+        "--preset",
+        "smoke",
+        "--out",
+        out,
+    ]
 
 
 def summarise(run_dir: str) -> dict:
@@ -41,8 +61,12 @@ def summarise(run_dir: str) -> dict:
     missing = [f for f in ARTEFACTS if not os.path.exists(os.path.join(run_dir, f))]
     with open(os.path.join(run_dir, "config.json")) as fh:
         tasks = json.load(fh)["config"]["tasks"]
-    missing += [f"best/{t}.{ext}" for t in tasks for ext in ("png", "gif")
-                if not os.path.exists(os.path.join(run_dir, "best", f"{t}.{ext}"))]
+    missing += [
+        f"best/{t}.{ext}"
+        for t in tasks
+        for ext in ("png", "gif")
+        if not os.path.exists(os.path.join(run_dir, "best", f"{t}.{ext}"))
+    ]
     if missing:
         raise RuntimeError(f"{run_dir}: missing {missing}")
     best: dict[str, float] = {}
@@ -54,9 +78,12 @@ def summarise(run_dir: str) -> dict:
             count[row["task"]] = count.get(row["task"], 0) + 1
             gens = per_generation.setdefault(row["task"], {})
             gens[row["generation"]] = max(gens.get(row["generation"], -float("inf")), row["fitness"])
-    return {"evaluations": count, "best_fitness": best,
-            "best_per_generation": {t: [round(g[k], 4) for k in sorted(g)] for t, g in per_generation.items()},
-            "last_beats_first": {t: g[max(g)] > g[min(g)] for t, g in per_generation.items()}}
+    return {
+        "evaluations": count,
+        "best_fitness": best,
+        "best_per_generation": {t: [round(g[k], 4) for k in sorted(g)] for t, g in per_generation.items()},
+        "last_beats_first": {t: g[max(g)] > g[min(g)] for t, g in per_generation.items()},
+    }
 
 
 def main(argv=None):
@@ -64,9 +91,15 @@ def main(argv=None):
     ap.add_argument("job", choices=("run", "sweep"))
     ap.add_argument("--out", default=None, help="where the run directories go (default: a temporary folder)")
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--timed", nargs=2, type=float, metavar=("WALL_S", "CPU_S"), default=None,
-                    help="record a job already run by hand into --out (same command, empty cache), timed "
-                         "outside this script (e.g. by /usr/bin/time), instead of running it")
+    ap.add_argument(
+        "--timed",
+        nargs=2,
+        type=float,
+        metavar=("WALL_S", "CPU_S"),
+        default=None,
+        help="record a job already run by hand into --out (same command, empty cache), timed "
+        "outside this script (e.g. by /usr/bin/time), instead of running it",
+    )
     ap.add_argument("--code", default=None, help="with --timed: the commit the job ran (default: HEAD)")
     a = ap.parse_args(argv)
     if a.timed:
@@ -93,8 +126,9 @@ def main(argv=None):
 def git_commit() -> str:
     try:
         rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True).stdout
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT, capture_output=True, text=True
+        ).stdout
         return rev.strip() + ("+changes" if dirty.strip() else "")
     except OSError:
         return "unknown"
@@ -102,11 +136,23 @@ def git_commit() -> str:
 
 def record(a, cmd, wall: float, cpu: float, timed_by: str, out: str | None = None, noisy=None) -> dict:
     out = out or a.out
-    runs = {name: summarise(os.path.join(out, name)) for name in sorted(os.listdir(out))
-            if os.path.exists(os.path.join(out, name, "config.json"))}
-    row = {"job": a.job, "command": " ".join(["python"] + cmd[1:]).replace(out, "OUT"), "machine": machine_name(),
-           "wall_s": round(wall, 1), "cpu_s": round(cpu, 1), "cpu_percent": round(100 * cpu / wall),
-           "compile_cache": "empty", "timed_by": timed_by, "code": a.code or git_commit(), "runs": runs}
+    runs = {
+        name: summarise(os.path.join(out, name))
+        for name in sorted(os.listdir(out))
+        if os.path.exists(os.path.join(out, name, "config.json"))
+    }
+    row = {
+        "job": a.job,
+        "command": " ".join(["python"] + cmd[1:]).replace(out, "OUT"),
+        "machine": machine_name(),
+        "wall_s": round(wall, 1),
+        "cpu_s": round(cpu, 1),
+        "cpu_percent": round(100 * cpu / wall),
+        "compile_cache": "empty",
+        "timed_by": timed_by,
+        "code": a.code or git_commit(),
+        "runs": runs,
+    }
     if noisy is not None:
         row["warning_lines"] = noisy
     write_result("job_time", row, key=("machine", "job", "code"))

@@ -17,6 +17,7 @@ By default the population is split over every device (on a CPU, one XLA host dev
 one process: misco_jax.sharding, `shard_map` over a 'bodies' axis); --devices N uses the first N. A
 population that does not split evenly is padded with a copy of its first body, trained but not counted.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -50,6 +51,7 @@ def population(n: int, seed: int = 0) -> list:
 
 def time_misco(task: str, bodies: list, updates: int, devices: int) -> dict:
     from misco_jax.sharding import body_mesh
+
     env = misco_jax.make(task)
     config = PPOConfig(num_updates=updates)
     mesh = body_mesh(jax.devices()[:devices]) if devices > 1 else None
@@ -62,10 +64,16 @@ def time_misco(task: str, bodies: list, updates: int, devices: int) -> dict:
     steps = config.env_steps * len(bodies)
     # this process's CPU time (every thread) over the timed wall time: 200 % keeps both cores of a 2-core CPU busy
     cpu_percent = 100.0 * ((cpu1.user - cpu0.user) + (cpu1.system - cpu0.system)) / seconds
-    return {"seconds": seconds, "compile_s": compile_s, "env_steps": steps, "env_steps_per_s": steps / seconds,
-            "cpu_percent": cpu_percent, "devices": devices,
-            "fitness_median": float(np.median(result.fitness)),
-            "contact_overflow": int(np.sum(result.metrics["contact_overflow"]))}
+    return {
+        "seconds": seconds,
+        "compile_s": compile_s,
+        "env_steps": steps,
+        "env_steps_per_s": steps / seconds,
+        "cpu_percent": cpu_percent,
+        "devices": devices,
+        "fitness_median": float(np.median(result.fitness)),
+        "contact_overflow": int(np.sum(result.metrics["contact_overflow"])),
+    }
 
 
 def main(argv=None) -> dict:
@@ -76,8 +84,12 @@ def main(argv=None) -> dict:
     p.add_argument("--baseline", choices=["none", "sb3"], default="none")
     p.add_argument("--baseline-bodies", type=int, default=2, help="bodies of the population timed with SB3")
     p.add_argument("--baseline-updates", type=int, default=10)
-    p.add_argument("--devices", type=int, default=None, help="split the population over the first N devices "
-                   "(default: every device; on a CPU one host device per core)")
+    p.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="split the population over the first N devices (default: every device; on a CPU one host device per core)",
+    )
     p.add_argument("--json", action="store_true")
     p.add_argument("--no-record", action="store_true")
     args = p.parse_args(argv)
@@ -90,22 +102,39 @@ def main(argv=None) -> dict:
         bodies = population(n)
         m = time_misco(args.task, bodies, args.updates, devices)
         per_update = m["seconds"] / args.updates
-        row = {"machine": machine, "device": jax.devices()[0].platform, "task": args.task, "population": n,
-               "updates": args.updates, **m,
-               "extrapolated_paper_budget_s": per_update * PAPER_UPDATES,
-               "extrapolated_generation_3x25_s": (per_update * PAPER_UPDATES * 3 * 25 / n),
-               "extrapolation_note": "linear in updates from the measured run; the generation figure scales "
-                                     "this population to 3 tasks x 25 bodies assuming the same per-body cost"}
+        row = {
+            "machine": machine,
+            "device": jax.devices()[0].platform,
+            "task": args.task,
+            "population": n,
+            "updates": args.updates,
+            **m,
+            "extrapolated_paper_budget_s": per_update * PAPER_UPDATES,
+            "extrapolated_generation_3x25_s": (per_update * PAPER_UPDATES * 3 * 25 / n),
+            "extrapolation_note": "linear in updates from the measured run; the generation figure scales "
+            "this population to 3 tasks x 25 bodies assuming the same per-body cost",
+        }
         if args.baseline == "sb3":
             from benchmarks.sb3_baseline import train_sb3
-            runs = [train_sb3(args.task, b, args.baseline_updates) for b in bodies[:args.baseline_bodies]]
+
+            runs = [train_sb3(args.task, b, args.baseline_updates) for b in bodies[: args.baseline_bodies]]
             rate = sum(r["env_steps"] for r in runs) / sum(r["seconds"] for r in runs)
-            row.update(sb3_env_steps_per_s=rate, sb3_bodies=len(runs), sb3_updates=args.baseline_updates,
-                       ratio_to_sb3=m["env_steps_per_s"] / rate)
-        print(f"{args.task} population {n}: {m['env_steps_per_s']:.0f} env steps/s, {m['seconds']:.1f} s for "
-              f"{args.updates} updates (compile {m['compile_s']:.1f} s)"
-              + (f"; EvoGym+SB3 {row['sb3_env_steps_per_s']:.0f}/s, ratio {row['ratio_to_sb3']:.2f}"
-                 if "sb3_env_steps_per_s" in row else ""), file=sys.stderr)
+            row.update(
+                sb3_env_steps_per_s=rate,
+                sb3_bodies=len(runs),
+                sb3_updates=args.baseline_updates,
+                ratio_to_sb3=m["env_steps_per_s"] / rate,
+            )
+        print(
+            f"{args.task} population {n}: {m['env_steps_per_s']:.0f} env steps/s, {m['seconds']:.1f} s for "
+            f"{args.updates} updates (compile {m['compile_s']:.1f} s)"
+            + (
+                f"; EvoGym+SB3 {row['sb3_env_steps_per_s']:.0f}/s, ratio {row['ratio_to_sb3']:.2f}"
+                if "sb3_env_steps_per_s" in row
+                else ""
+            ),
+            file=sys.stderr,
+        )
         if not args.no_record:
             write_result("ppo_population", row, ("machine", "task", "population", "updates", "devices"))
     if args.json:

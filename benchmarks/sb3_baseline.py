@@ -5,6 +5,7 @@ a project dependency. One body trains in one process: 4 DummyVecEnv envs x 128 s
 4 epochs x 4 minibatches of 128, VecNormalize (clip 10), clip 0.1 (value clipped too), lr 2.5e-4
 decaying over the nominal 19,531 updates, entropy 0.01, value coefficient 0.5, separate 2x64 tanh
 actor and critic with orthogonal init."""
+
 from __future__ import annotations
 
 import time
@@ -32,8 +33,9 @@ def _make_env(task, body):
     return ShiftedAction(gym.make(task, body=np.asarray(body)))
 
 
-def train_sb3(task: str, body, updates: int, seed: int = 1, threads: int | None = None,
-              eval_interval: int | None = None) -> dict:
+def train_sb3(
+    task: str, body, updates: int, seed: int = 1, threads: int | None = None, eval_interval: int | None = None
+) -> dict:
     """Train for `updates` PPO updates and return {'seconds', 'env_steps', 'env_steps_per_s'}; with
     eval_interval, also 'eval_returns': deterministic one-episode returns (frozen VecNormalize statistics)
     after every eval_interval updates (evaluation time is not counted in 'seconds')."""
@@ -54,11 +56,27 @@ def train_sb3(task: str, body, updates: int, seed: int = 1, threads: int | None 
     def schedule(progress_remaining):  # SB3 passes 1 -> 0 over this run; rescale to the nominal horizon
         return lr0 * (1.0 - (1.0 - progress_remaining) * total_fraction)
 
-    model = PPO("MlpPolicy", venv, n_steps=128, batch_size=128, n_epochs=4, learning_rate=schedule,
-                clip_range=0.1, clip_range_vf=0.1, ent_coef=0.01, vf_coef=0.5, gae_lambda=0.95, gamma=0.99,
-                max_grad_norm=0.5, seed=seed, device="cpu", verbose=0,
-                policy_kwargs=dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=torch.nn.Tanh,
-                                   ortho_init=True, log_std_init=0.0))
+    model = PPO(
+        "MlpPolicy",
+        venv,
+        n_steps=128,
+        batch_size=128,
+        n_epochs=4,
+        learning_rate=schedule,
+        clip_range=0.1,
+        clip_range_vf=0.1,
+        ent_coef=0.01,
+        vf_coef=0.5,
+        gae_lambda=0.95,
+        gamma=0.99,
+        max_grad_norm=0.5,
+        seed=seed,
+        device="cpu",
+        verbose=0,
+        policy_kwargs=dict(
+            net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=torch.nn.Tanh, ortho_init=True, log_std_init=0.0
+        ),
+    )
     steps = updates * 512
     chunk = updates if not eval_interval else eval_interval
     seconds, done, evals = 0.0, 0, []
@@ -84,8 +102,11 @@ def _evaluate(task, body, model, train_venv) -> float:
     obs, _ = env.reset(seed=2)
     total, done = 0.0, False
     while not done:
-        norm = np.clip((obs - train_venv.obs_rms.mean) / np.sqrt(train_venv.obs_rms.var + train_venv.epsilon),
-                       -train_venv.clip_obs, train_venv.clip_obs)
+        norm = np.clip(
+            (obs - train_venv.obs_rms.mean) / np.sqrt(train_venv.obs_rms.var + train_venv.epsilon),
+            -train_venv.clip_obs,
+            train_venv.clip_obs,
+        )
         action, _ = model.predict(norm.astype(np.float32), deterministic=True)
         obs, reward, terminated, truncated, _ = env.step(action)
         total += float(reward)
@@ -99,6 +120,7 @@ def main(argv=None) -> dict:
     import json
     import os
     import sys
+
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     from benchmarks.common import machine_name, write_result
 
@@ -111,9 +133,17 @@ def main(argv=None) -> dict:
     args = p.parse_args(argv)
     body = json.loads(args.body)
     out = train_sb3(args.task, body, args.updates, seed=args.seed, eval_interval=args.eval_interval)
-    row = {"machine": machine_name(), "trainer": "evogym+sb3", "task": args.task, "body": body,
-           "seed": args.seed, "updates": args.updates, "max_eval": max(r for _, r in out["eval_returns"]),
-           "eval_returns": out["eval_returns"], "env_steps_per_s": out["env_steps_per_s"]}
+    row = {
+        "machine": machine_name(),
+        "trainer": "evogym+sb3",
+        "task": args.task,
+        "body": body,
+        "seed": args.seed,
+        "updates": args.updates,
+        "max_eval": max(r for _, r in out["eval_returns"]),
+        "eval_returns": out["eval_returns"],
+        "env_steps_per_s": out["env_steps_per_s"],
+    }
     write_result("ppo_learning", row, ("trainer", "task", "body", "seed", "updates"))
     print(json.dumps(row))
     return row

@@ -8,6 +8,7 @@ show what each piece costs: "no narrow phase" keeps the contact candidates (boxe
 terrain window) and drops the chunk loop, so the two contact variants split contact into its stages.
 Results are merged into benchmarks/results/sim_profile.json.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -37,8 +38,9 @@ def _no_narrow_phase(pos, fd_vel, body, terrain, layout, capacity):
     """The candidates (boxes, reach filter, terrain window) without the narrow phase: kept alive by a
     zero-weighted sum so that XLA cannot drop them."""
     c = physics._contact_inputs(pos, body, terrain, layout)
-    ds, _, spill = physics.window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"],
-                                            capacity.window)
+    ds, _, spill = physics.window_candidates(
+        c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"], capacity.window
+    )
     alive = jnp.sum(ds) + jnp.sum(c["dd_mask"]) + jnp.sum(c["cell_corners"])
     return jnp.zeros_like(pos) + 0 * alive, c["overlap"], spill
 
@@ -60,15 +62,19 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=100)
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--sampled", type=int, default=0,
-                    help="use N bodies from EvoGym's sampler (seed 0), cycled over the batch, instead of the "
-                         "default Walker body")
+    ap.add_argument(
+        "--sampled",
+        type=int,
+        default=0,
+        help="use N bodies from EvoGym's sampler (seed 0), cycled over the batch, instead of the default Walker body",
+    )
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     bodies = [DEFAULT_BODY]
     if a.sampled:
         import numpy as np
         from misco_jax.bodies import sample_robot
+
         rng = np.random.default_rng(0)
         bodies = [sample_robot(rng).tolist() for _ in range(a.sampled)]
     rows, us = {}, {}
@@ -83,12 +89,21 @@ def main(argv=None):
             for k, v in saved.items():
                 setattr(physics, k, v)
         us[name] = 1e6 / rows[name] / physics.SUBSTEPS
-        print(f"{name:22s} {rows[name]:8.0f} env steps/s  {us[name]:6.2f} us per env substep", file=sys.stderr,
-              flush=True)
+        print(
+            f"{name:22s} {rows[name]:8.0f} env steps/s  {us[name]:6.2f} us per env substep", file=sys.stderr, flush=True
+        )
     full = rows["full"]
     share = {f"share_{k.replace(' ', '_').replace(',', '')}": 1 - full / v for k, v in rows.items() if k != "full"}
-    row = {"task": a.task, "batch": a.batch, "bodies": f"sampled {a.sampled}" if a.sampled else "default",
-           "machine": machine_name(), "devices": 1, "env_steps_per_s": rows, "us_per_env_substep": us, **share}
+    row = {
+        "task": a.task,
+        "batch": a.batch,
+        "bodies": f"sampled {a.sampled}" if a.sampled else "default",
+        "machine": machine_name(),
+        "devices": 1,
+        "env_steps_per_s": rows,
+        "us_per_env_substep": us,
+        **share,
+    }
     write_result("sim_profile", row, key=("machine", "task", "batch", "bodies"))
     if a.json:
         print(json.dumps(row))

@@ -25,6 +25,7 @@ script asks XLA for one host device per core before JAX starts, unless XLA_FLAGS
 program keeps about one core busy), timed side by side: the rate is every process's env steps over
 the slowest one's time. EvoGym is timed in this process between those measurements, never alongside.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,8 +37,9 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "")
-                               + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}").strip()
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={os.cpu_count() or 1}"
+    ).strip()
 
 import misco_jax  # noqa: E402
 
@@ -85,8 +87,17 @@ def default_per_call(batch: int) -> int:
     return max(1, min(50, 20_000 // batch))
 
 
-def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int | None, seed: int,
-                  devices: int = 1, per_call: int | None = None, physics: str = "fast"):
+def prepare_misco(
+    task: str,
+    batch: int,
+    precision: str,
+    bodies,
+    steps: int | None,
+    seed: int,
+    devices: int = 1,
+    per_call: int | None = None,
+    physics: str = "fast",
+):
     """Compile the batched rollout, split over `devices` host devices; returns (compile seconds, a
     function timing one measurement: (seconds, env steps)). `per_call` env steps per compiled call
     (default: `default_per_call`)."""
@@ -98,8 +109,11 @@ def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int | No
     _, states = reset(keys, params)
     if devices > 1:
         local = jax.local_devices()[:devices]
-        keys, states, params = shard_batch(keys, 0, local), shard_batch(states, 0, local), shard_batch(
-            params, env.batch_axes(), local)
+        keys, states, params = (
+            shard_batch(keys, 0, local),
+            shard_batch(states, 0, local),
+            shard_batch(params, env.batch_axes(), local),
+        )
     per_call = per_call or default_per_call(batch)
     calls = 1 if steps is None else max(1, -(-steps // per_call))
     runner = make_runner(env, per_call, devices)
@@ -127,8 +141,7 @@ def prepare_misco(task: str, batch: int, precision: str, bodies, steps: int | No
 
 def _process_main(conn, task, batch, precision, bodies, steps, seed, per_call, physics):
     """One process of a --processes run: compile, then time a measurement whenever the parent asks."""
-    compile_s, measure = prepare_misco(task, batch, precision, bodies, steps, seed, per_call=per_call,
-                                       physics=physics)
+    compile_s, measure = prepare_misco(task, batch, precision, bodies, steps, seed, per_call=per_call, physics=physics)
     conn.send(compile_s)
     while True:
         msg = conn.recv()
@@ -137,20 +150,32 @@ def _process_main(conn, task, batch, precision, bodies, steps, seed, per_call, p
         conn.send(measure(msg))
 
 
-def prepare_processes(task: str, batch: int, precision: str, bodies, steps: int | None, seed: int,
-                      processes: int, per_call: int | None = None, physics: str = "fast"):
+def prepare_processes(
+    task: str,
+    batch: int,
+    precision: str,
+    bodies,
+    steps: int | None,
+    seed: int,
+    processes: int,
+    per_call: int | None = None,
+    physics: str = "fast",
+):
     """The batch split over `processes` spawned processes; returns (compile s, measure -> (seconds, steps)).
 
     Each process gets its own seed offset, so the processes do not replay identical random actions."""
     import multiprocessing
+
     context = multiprocessing.get_context("spawn")
     shares = [batch // processes + (i < batch % processes) for i in range(processes)]
     pipes, procs = [], []
     for i, share in enumerate(shares):
         parent, child = context.Pipe()
-        proc = context.Process(target=_process_main,
-                               args=(child, task, share, precision, bodies, steps, seed + i, per_call, physics),
-                               daemon=True)
+        proc = context.Process(
+            target=_process_main,
+            args=(child, task, share, precision, bodies, steps, seed + i, per_call, physics),
+            daemon=True,
+        )
         proc.start()
         pipes.append(parent)
         procs.append(proc)
@@ -204,32 +229,61 @@ def prepare_evogym(task: str, body, steps: int, seed: int):
 
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--task", default="Walker-v0", help="task name, or 'all' for every task (misco_jax.TASKS)")
+    ap.add_argument(
+        "--task", nargs="+", default=["Walker-v0"], help="task names, or 'all' for every task (misco_jax.TASKS)"
+    )
     ap.add_argument("--batch", type=int, nargs="+", default=[100])
     ap.add_argument("--precision", default="float64", choices=["float64", "float32"])
-    ap.add_argument("--physics", nargs="+", default=["fast"], choices=["fast", "exact"],
-                    help="simulator kernel(s) to time, each against EvoGym in the same run (default fast)")
+    ap.add_argument(
+        "--physics",
+        nargs="+",
+        default=["fast"],
+        choices=["fast", "exact"],
+        help="simulator kernel(s) to time, each against EvoGym in the same run (default fast)",
+    )
     ap.add_argument("--bodies", default=None, help="JSON list of bodies, or a .json file holding one")
-    ap.add_argument("--steps", type=int, default=None,
-                    help="env steps timed per env and repeat, at least (default: one compiled call; --seconds "
-                         "decides)")
+    ap.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="env steps timed per env and repeat, at least (default: one compiled call; --seconds decides)",
+    )
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--steps-per-call", type=int, default=None,
-                    help="env steps per compiled call (default 50, fewer above batch 400); the slow large scenes "
-                         "(BridgeWalker, CaveCrawler, Traverser, Climber-v1) need fewer for a row to fit its --seconds")
-    ap.add_argument("--repeats", type=int, default=3,
-                    help="alternating measurements of misco-jax and EvoGym; medians are reported")
-    ap.add_argument("--seconds", type=float, default=10.0,
-                    help="wall time each row of misco-jax is timed for, in all, split over the repeats (EvoGym "
-                         "gets a third of it per repeat)")
-    ap.add_argument("--sweep", action="store_true",
-                    help="batches 1, 25, 100, 400, 1000 and 4096 in float64 and float32 (overrides --batch and "
-                         "--precision)")
-    ap.add_argument("--processes", type=int, default=1,
-                    help="split each batch over this many processes, timed side by side (default 1)")
-    ap.add_argument("--devices", type=int, default=None,
-                    help="split each batch over this many devices of this process (default: every local device, "
-                         "one per core on a CPU; 1 with --processes)")
+    ap.add_argument(
+        "--steps-per-call",
+        type=int,
+        default=None,
+        help="env steps per compiled call (default 50, fewer above batch 400); the slow large scenes "
+        "(BridgeWalker, CaveCrawler, Traverser, Climber-v1) need fewer for a row to fit its --seconds",
+    )
+    ap.add_argument(
+        "--repeats", type=int, default=3, help="alternating measurements of misco-jax and EvoGym; medians are reported"
+    )
+    ap.add_argument(
+        "--seconds",
+        type=float,
+        default=10.0,
+        help="wall time each row of misco-jax is timed for, in all, split over the repeats (EvoGym "
+        "gets a third of it per repeat)",
+    )
+    ap.add_argument(
+        "--sweep",
+        action="store_true",
+        help="batches 1, 25, 100, 400, 1000 and 4096 in float64 and float32 (overrides --batch and --precision)",
+    )
+    ap.add_argument(
+        "--processes",
+        type=int,
+        default=1,
+        help="split each batch over this many processes, timed side by side (default 1)",
+    )
+    ap.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="split each batch over this many devices of this process (default: every local device, "
+        "one per core on a CPU; 1 with --processes)",
+    )
     ap.add_argument("--no-evogym", action="store_true", help="skip the EvoGym comparison")
     ap.add_argument("--no-record", action="store_true", help="do not write benchmarks/results/")
     ap.add_argument("--json", action="store_true")
@@ -251,12 +305,20 @@ def main(argv=None) -> dict:
     if a.bodies:
         text = open(a.bodies).read() if os.path.isfile(a.bodies) else a.bodies
         bodies = json.loads(text)
-    tasks = list(misco_jax.TASKS) if a.task == "all" else [a.task]
-    runs = ([(b, p) for p in ("float64", "float32") for b in SWEEP_BATCHES] if a.sweep
-            else [(b, a.precision) for b in a.batch])
+    tasks = list(misco_jax.TASKS) if a.task == ["all"] else a.task
+    unknown = [t for t in tasks if t not in misco_jax.TASKS]
+    if unknown:
+        ap.error(f"unknown task(s) {unknown}; see misco_jax.TASKS")
+    runs = (
+        [(b, p) for p in ("float64", "float32") for b in SWEEP_BATCHES]
+        if a.sweep
+        else [(b, a.precision) for b in a.batch]
+    )
     if any(b % a.devices for b, _ in runs):
-        ap.error(f"every batch must be a multiple of --devices ({a.devices})"
-                 + ("; the sweep's batches 1 and 25 need --devices 1" if a.sweep else ""))
+        ap.error(
+            f"every batch must be a multiple of --devices ({a.devices})"
+            + ("; the sweep's batches 1 and 25 need --devices 1" if a.sweep else "")
+        )
     rows = []
     fma = "xla_cpu_max_isa" not in os.environ.get("XLA_FLAGS", "")  # XLA may emit FMAs (same results)
     per_repeat = a.seconds / a.repeats
@@ -264,11 +326,13 @@ def main(argv=None) -> dict:
         evogym = None if a.no_evogym else prepare_evogym(task, bodies[0], 500, a.seed)
         for (batch, precision), physics in ((r, p) for r in runs for p in a.physics):
             if a.processes == 1:
-                compile_s, measure = prepare_misco(task, batch, precision, bodies, a.steps, a.seed,
-                                                   a.devices, a.steps_per_call, physics)
+                compile_s, measure = prepare_misco(
+                    task, batch, precision, bodies, a.steps, a.seed, a.devices, a.steps_per_call, physics
+                )
             else:
-                compile_s, measure = prepare_processes(task, batch, precision, bodies, a.steps, a.seed,
-                                                       a.processes, a.steps_per_call, physics)
+                compile_s, measure = prepare_processes(
+                    task, batch, precision, bodies, a.steps, a.seed, a.processes, a.steps_per_call, physics
+                )
             ours, theirs, wall, counted = [], [], 0.0, 0
             for _ in range(a.repeats):  # alternate, so that load on the shared machine hits both alike
                 seconds, steps = measure(per_repeat)
@@ -278,26 +342,45 @@ def main(argv=None) -> dict:
                     theirs.append(evogym(per_repeat / 3))
             if hasattr(measure, "close"):
                 measure.close()
-            row = {"task": task, "batch": batch, "precision": precision, "physics": physics,
-                   "commit": commit(), "command": " ".join(["python", "benchmarks/sim_throughput.py"] + list(argv or sys.argv[1:])),
-                   "device": jax.devices()[0].platform,
-                   "machine": machine_name(), "fma": fma, "devices": a.devices,
-                   "processes": a.processes, "env_steps_per_s": statistics.median(ours),
-                   "compile_s": compile_s, "timed_s": wall, "timed_env_steps": counted, "repeats": a.repeats,
-                   "steps_per_call": a.steps_per_call or default_per_call(batch // a.processes),
-                   "env_steps_per_s_all": ours}
+            row = {
+                "task": task,
+                "batch": batch,
+                "precision": precision,
+                "physics": physics,
+                "commit": commit(),
+                "command": " ".join(["python", "benchmarks/sim_throughput.py"] + list(argv or sys.argv[1:])),
+                "device": jax.devices()[0].platform,
+                "machine": machine_name(),
+                "fma": fma,
+                "devices": a.devices,
+                "processes": a.processes,
+                "env_steps_per_s": statistics.median(ours),
+                "compile_s": compile_s,
+                "timed_s": wall,
+                "timed_env_steps": counted,
+                "repeats": a.repeats,
+                "steps_per_call": a.steps_per_call or default_per_call(batch // a.processes),
+                "env_steps_per_s_all": ours,
+            }
             if theirs:
                 row["evogym_env_steps_per_s"] = statistics.median(theirs)
                 row["evogym_env_steps_per_s_all"] = theirs
                 row["ratio"] = row["env_steps_per_s"] / row["evogym_env_steps_per_s"]
             rows.append(row)
-            print(f"{task:18s} {physics:5s} batch {batch:6d} {precision} {a.devices} device(s) x{a.processes} process(es): {row['env_steps_per_s']:10.0f} env steps/s "
-                  f"(compile {compile_s:.1f} s)"
-                  + (f", EvoGym {row['evogym_env_steps_per_s']:.0f}/s, ratio {row['ratio']:.2f}" if theirs else ""),
-                  file=sys.stderr, flush=True)
+            print(
+                f"{task:18s} {physics:5s} batch {batch:6d} {precision} {a.devices} device(s) "
+                f"x{a.processes} process(es): {row['env_steps_per_s']:10.0f} env steps/s "
+                f"(compile {compile_s:.1f} s)"
+                + (f", EvoGym {row['evogym_env_steps_per_s']:.0f}/s, ratio {row['ratio']:.2f}" if theirs else ""),
+                file=sys.stderr,
+                flush=True,
+            )
             if not a.no_record:
-                write_result("sim_throughput", row, key=("machine", "task", "batch", "precision", "physics", "device",
-                                                          "fma", "devices", "processes"))
+                write_result(
+                    "sim_throughput",
+                    row,
+                    key=("machine", "task", "batch", "precision", "physics", "device", "fma", "devices", "processes"),
+                )
     out = rows[0] if len(rows) == 1 else {"rows": rows, **rows[-1]}
     if a.json:
         print(json.dumps(out))

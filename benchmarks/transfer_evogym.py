@@ -6,6 +6,7 @@ For each entry of RUN_DIR/results.json, the controller is loaded with misco_jax.
 drives EvoGym's own environment for one episode (deterministic, to termination or the time limit).
 Its return is compared with the entry's final_return (misco-jax's own deterministic episode).
 Results merge into benchmarks/results/transfer.json. Needs the `evogym` package (DEVELOPERS.md)."""
+
 from __future__ import annotations
 
 import json
@@ -50,12 +51,23 @@ def main(argv=None) -> list:
             evogym_return = run_in_evogym(e["task"], e["body"], ctrl)
             gap = abs(evogym_return - e["final_return"])
             ok = gap <= max(0.3, 0.1 * abs(e["final_return"]))
-            row = {"machine": machine_name(), "task": e["task"], "body": e["body"], "seed": e["seed"],
-                   "updates": e["updates"], "misco_final_return": e["final_return"],
-                   "evogym_return": evogym_return, "abs_gap": gap, "within_10pct_or_0.3": ok}
+            row = {
+                "machine": machine_name(),
+                "task": e["task"],
+                "body": e["body"],
+                "seed": e["seed"],
+                "updates": e["updates"],
+                "misco_final_return": e["final_return"],
+                "evogym_return": evogym_return,
+                "abs_gap": gap,
+                "within_10pct_or_0.3": ok,
+            }
             rows.append(row)
-            print(f"{e['task']} seed {e['seed']}: misco-jax {e['final_return']:.4f}, EvoGym {evogym_return:.4f}, "
-                  f"gap {gap:.4f} {'ok' if ok else 'TOO LARGE'}", file=sys.stderr)
+            print(
+                f"{e['task']} seed {e['seed']}: misco-jax {e['final_return']:.4f}, EvoGym {evogym_return:.4f}, "
+                f"gap {gap:.4f} {'ok' if ok else 'TOO LARGE'}",
+                file=sys.stderr,
+            )
             write_result("transfer", row, ("task", "seed", "updates", "body"))
     return rows
 

@@ -1,4 +1,5 @@
 """The paper's comparison tables and figures from finished run directories. `python -m experiments.report --help`."""
+
 from __future__ import annotations
 
 import argparse
@@ -20,8 +21,15 @@ from misco_jax.io import atomic_write_bytes
 from misco_jax.runs import FAILURE_POLICY, FORMAT, method_label
 
 # Row order and display names of the paper's tables (Fig. boxplot, Table MDS, Supp. Table ablation).
-MAIN_ALGOS = {"misco-a": "MISCO-A", "misco-b": "MISCO-B", "ga": "GA", "bo": "BO", "cppn-neat": "CPPN-NEAT",
-              "robogan": "RoboGAN", "morphvae": "MorphVAE"}
+MAIN_ALGOS = {
+    "misco-a": "MISCO-A",
+    "misco-b": "MISCO-B",
+    "ga": "GA",
+    "bo": "BO",
+    "cppn-neat": "CPPN-NEAT",
+    "robogan": "RoboGAN",
+    "morphvae": "MorphVAE",
+}
 ABLATIONS = {"-no-nca": "w/o NCA", "-attention": "w-ATT", "-no-condition": "w/o C", "-no-vae": "w/o VAE"}
 _ABLATION_RE = re.compile(r"^misco-([ab])(" + "|".join(map(re.escape, ABLATIONS)) + r")$")
 MISSING = "—"  # a combination with no runs
@@ -76,6 +84,7 @@ def ablation_order(algo: str):
 @dataclasses.dataclass(frozen=True)
 class TaskRun:
     """One run's evaluations on one task, in evaluation order."""
+
     fitness: np.ndarray  # (n,) float64
     bodies: np.ndarray  # (n, H, W) int64 material codes
     generation: np.ndarray  # (n,) int64
@@ -113,11 +122,14 @@ def find_run_dirs(paths) -> list[str]:
             if os.path.isfile(os.path.join(c, "config.json")):
                 here.append(c)
                 continue
-            here.extend(os.path.join(c, g) for g in sorted(os.listdir(c))
-                        if os.path.isfile(os.path.join(c, g, "config.json")))
+            here.extend(
+                os.path.join(c, g) for g in sorted(os.listdir(c)) if os.path.isfile(os.path.join(c, g, "config.json"))
+            )
         if not here:
-            raise ReportError(f"{p}: no config.json in it or one or two levels down; not a run directory "
-                              "(python -m experiments.run writes one) nor a folder of them")
+            raise ReportError(
+                f"{p}: no config.json in it or one or two levels down; not a run directory "
+                "(python -m experiments.run writes one) nor a folder of them"
+            )
         found.extend(here)
     unique, seen = [], set()
     for p in found:
@@ -139,8 +151,12 @@ def _parse_row(line: str):
         fallback = int(row.get("fallback", 0))
     except (ValueError, KeyError, TypeError):
         return None
-    if not isinstance(task, str) or (fit is not None and not math.isfinite(fit)) or isinstance(gen, bool) \
-            or not isinstance(gen, int):
+    if (
+        not isinstance(task, str)
+        or (fit is not None and not math.isfinite(fit))
+        or isinstance(gen, bool)
+        or not isinstance(gen, int)
+    ):
         return None
     if body.ndim != 2 or body.size == 0 or not np.issubdtype(body.dtype, np.integer):
         return None
@@ -165,8 +181,9 @@ def load_run(path: str, warn=None) -> Run:
     if not isinstance(config, dict) or not isinstance(config.get("algo"), str):
         raise ReportError(f"{cfg_path}: has no config.algo; not written by python -m experiments.run")
     if record.get("format") != FORMAT:
-        raise ReportError(f"{cfg_path}: run-directory format {record.get('format')!r}, this report reads "
-                          f"format {FORMAT}")
+        raise ReportError(
+            f"{cfg_path}: run-directory format {record.get('format')!r}, this report reads format {FORMAT}"
+        )
     eval_path = os.path.join(path, "evaluations.jsonl")
     if not os.path.isfile(eval_path):
         raise ReportError(f"{path}: no evaluations.jsonl; the run has not finished a generation")
@@ -186,8 +203,10 @@ def load_run(path: str, warn=None) -> Run:
                 rows.setdefault(task, []).append((fit, body, gen))
     if bad:
         shown = ", ".join(map(str, bad[:5])) + (", ..." if len(bad) > 5 else "")
-        warn(f"{eval_path}: skipped {len(bad)} line(s) that do not parse as an evaluation (line {shown}); "
-             "a run killed while writing leaves one")
+        warn(
+            f"{eval_path}: skipped {len(bad)} line(s) that do not parse as an evaluation (line {shown}); "
+            "a run killed while writing leaves one"
+        )
     if not rows:
         raise ReportError(f"{eval_path}: no evaluations")
     listed = [t for t in config.get("tasks", []) if isinstance(t, str)]
@@ -203,14 +222,21 @@ def load_run(path: str, warn=None) -> Run:
         tasks[t] = TaskRun(np.asarray(fit, dtype=np.float64), np.stack(bodies), np.asarray(gens, dtype=np.int64))
     seed = record.get("seed")
     pop = config.get("pop_size")
-    return Run(path=path, algo=method_label(config["algo"], config), seed=seed if isinstance(seed, int) else -1,
-               preset=record.get("preset"), pop_size=pop if isinstance(pop, int) and pop > 0 else None, tasks=tasks,
-               events=events)
+    return Run(
+        path=path,
+        algo=method_label(config["algo"], config),
+        seed=seed if isinstance(seed, int) else -1,
+        preset=record.get("preset"),
+        pop_size=pop if isinstance(pop, int) and pop > 0 else None,
+        tasks=tasks,
+        events=events,
+    )
 
 
 @dataclasses.dataclass
 class Results:
     """Every run's evaluations grouped by (algorithm, task); one TaskRun per seed."""
+
     algos: list  # in table order
     tasks: list  # in order of first appearance (a MISCO run lists its group in the paper's order)
     cells: dict  # (algo, task) -> list[TaskRun]
@@ -316,8 +342,12 @@ class Table:
     notes: list
 
     def markdown(self) -> str:
-        lines = [f"# {self.title}", "", "| " + " | ".join(self.md_header) + " |",
-                 "| " + " | ".join(["---"] + ["---:"] * (len(self.md_header) - 1)) + " |"]
+        lines = [
+            f"# {self.title}",
+            "",
+            "| " + " | ".join(self.md_header) + " |",
+            "| " + " | ".join(["---"] + ["---:"] * (len(self.md_header) - 1)) + " |",
+        ]
         lines += ["| " + " | ".join(r) + " |" for r in self.md_rows]
         if not self.md_rows:
             lines.append("| (no runs) |" + " |" * (len(self.md_header) - 1))
@@ -333,12 +363,15 @@ class Table:
 
 def _ranked_table(res: Results, algos, name: str, title: str, metric, value_notes) -> Table:
     """Mean +- std over seeds of a per-run scalar `metric`, ranked within each task (higher = better)."""
-    stats = {(a, t): mean_std([metric(tr) for tr in res.cells[(a, t)]])
-             for a in algos for t in res.tasks if res.has(a, t)}
+    stats = {
+        (a, t): mean_std([metric(tr) for tr in res.cells[(a, t)]]) for a in algos for t in res.tasks if res.has(a, t)
+    }
     rank_by_task = {t: ranks({a: stats[(a, t)][0] for a in algos if (a, t) in stats}) for t in res.tasks}
     # the paper marks the best overall in bold and the best baseline (not a MISCO variant) underlined
-    best_baseline = {t: max([stats[(a, t)][0] for a in algos if (a, t) in stats and not a.startswith("misco-")],
-                            default=None) for t in res.tasks}
+    best_baseline = {
+        t: max([stats[(a, t)][0] for a in algos if (a, t) in stats and not a.startswith("misco-")], default=None)
+        for t in res.tasks
+    }
     avg = average_ranks(rank_by_task, algos)
     md_rows, csv_rows = [], []
     for a in algos:
@@ -366,20 +399,39 @@ def _ranked_table(res: Results, algos, name: str, title: str, metric, value_note
         "Cells: mean ± sample standard deviation (ddof 1) over seeds, (rank within the task: 1 = best, ties "
         "share the mean rank); bold = best on the task, italic = best baseline when a MISCO variant is best; "
         f"average rank over the tasks the algorithm ran; {MISSING} = no runs.",
-        seeds_note(res, algos)]
-    return Table(name, title, ["Algorithm"] + list(res.tasks) + ["Average rank"], md_rows,
-                 header + ["average_rank"], csv_rows, notes)
+        seeds_note(res, algos),
+    ]
+    return Table(
+        name,
+        title,
+        ["Algorithm"] + list(res.tasks) + ["Average rank"],
+        md_rows,
+        header + ["average_rank"],
+        csv_rows,
+        notes,
+    )
 
 
 def best_fitness_table(res: Results, algos) -> Table:
-    return _ranked_table(res, algos, "best_fitness", "Best fitness (at the last evaluation)", final_best,
-                         ["Best fitness found by the run's last evaluation (paper Fig. boxplot a)."])
+    return _ranked_table(
+        res,
+        algos,
+        "best_fitness",
+        "Best fitness (at the last evaluation)",
+        final_best,
+        ["Best fitness found by the run's last evaluation (paper Fig. boxplot a)."],
+    )
 
 
 def average_fitness_table(res: Results, algos) -> Table:
-    return _ranked_table(res, algos, "average_fitness", "Average fitness (CFTA at the last evaluation)",
-                         final_cfta, ["CFTA at the last evaluation, i.e. the mean fitness of all the run's "
-                                      "evaluations (paper Fig. boxplot b)."])
+    return _ranked_table(
+        res,
+        algos,
+        "average_fitness",
+        "Average fitness (CFTA at the last evaluation)",
+        final_cfta,
+        ["CFTA at the last evaluation, i.e. the mean fitness of all the run's evaluations (paper Fig. boxplot b)."],
+    )
 
 
 def _pooled(res: Results, algos, task) -> list:
@@ -389,8 +441,11 @@ def _pooled(res: Results, algos, task) -> list:
 def mds_table(res: Results, algos, q: float = 0.95) -> Table:
     """MDS of each algorithm's high performers (all its seeds' robots pooled) above the q-quantile of every
     fitness of `algos` pooled on the task; NA with fewer than two high performers."""
-    thresholds = {t: metrics.high_performer_threshold(_pooled(res, algos, t), q) for t in res.tasks
-                  if any(res.has(a, t) for a in algos)}
+    thresholds = {
+        t: metrics.high_performer_threshold(_pooled(res, algos, t), q)
+        for t in res.tasks
+        if any(res.has(a, t) for a in algos)
+    }
     values, counts = {}, {}
     for a in algos:
         for t in res.tasks:
@@ -430,9 +485,17 @@ def mds_table(res: Results, algos, q: float = 0.95) -> Table:
         "Thresholds: " + ", ".join(f"{t} {v:.4g}" for t, v in thresholds.items()) + ".",
         "Cells: MDS (rank within the task, 1 = most diverse) [number of high performers]; NA = fewer than two "
         f"high performers; {MISSING} = no runs.",
-        seeds_note(res, algos, what="pools")]
-    return Table("mds", "Morphological diversity score (MDS) of high performers", ["Algorithm"] + list(res.tasks)
-                 + ["Average rank"], md_rows, header + ["average_rank"], csv_rows, notes)
+        seeds_note(res, algos, what="pools"),
+    ]
+    return Table(
+        "mds",
+        "Morphological diversity score (MDS) of high performers",
+        ["Algorithm"] + list(res.tasks) + ["Average rank"],
+        md_rows,
+        header + ["average_rank"],
+        csv_rows,
+        notes,
+    )
 
 
 def best_per_generation(tr: TaskRun) -> np.ndarray:
@@ -443,8 +506,9 @@ def best_per_generation(tr: TaskRun) -> np.ndarray:
 
 def acr_table(res: Results, algos) -> Table:
     """ACR_K (metrics.acr) over each cell's seeds at the last generation K they all completed."""
-    f_star = {t: metrics.estimate_f_star(_pooled(res, algos, t)) for t in res.tasks
-              if any(res.has(a, t) for a in algos)}
+    f_star = {
+        t: metrics.estimate_f_star(_pooled(res, algos, t)) for t in res.tasks if any(res.has(a, t) for a in algos)
+    }
     values, ks = {}, {}
     for a in algos:
         for t in res.tasks:
@@ -453,8 +517,7 @@ def acr_table(res: Results, algos) -> Table:
             per_seed = [best_per_generation(tr) for tr in res.cells[(a, t)]]
             g = min(len(b) for b in per_seed)
             ks[(a, t)] = g - 1
-            values[(a, t)] = (metrics.acr(np.stack([b[:g] for b in per_seed]), f_star[t]) if g >= 2
-                              else float("nan"))
+            values[(a, t)] = metrics.acr(np.stack([b[:g] for b in per_seed]), f_star[t]) if g >= 2 else float("nan")
     rank_by_task = {t: ranks({a: values[(a, t)] for a in algos if (a, t) in values}) for t in res.tasks}
     avg = average_ranks(rank_by_task, algos)
     md_rows, csv_rows = [], []
@@ -479,14 +542,23 @@ def acr_table(res: Results, algos) -> Table:
     notes = [
         "Note: f* is estimated as the best fitness found by any algorithm in this table and any seed on the task "
         "(the true optimum is unknown), so ACR is relative to the best known design: "
-        + ", ".join(f"{t} f* = {v:.4g}" for t, v in f_star.items()) + ".",
+        + ", ".join(f"{t} f* = {v:.4g}" for t, v in f_star.items())
+        + ".",
         "ACR_K = 1 - (e_K / e_0)^(1/K), e_k = mean over seeds of f* - (best fitness up to generation k), at the "
         "last generation K that all the cell's seeds completed (paper Definition 1; misco_jax.metrics.acr). "
         "Cells: ACR (rank within the task, 1 = fastest); NA = undefined (fewer than two generations, or f* "
         f"found in generation 0); {MISSING} = no runs.",
-        seeds_note(res, algos, what="takes the expectation over")]
-    return Table("acr", "Average convergence rate (ACR)", ["Algorithm"] + list(res.tasks) + ["Average rank"],
-                 md_rows, header + ["average_rank"], csv_rows, notes)
+        seeds_note(res, algos, what="takes the expectation over"),
+    ]
+    return Table(
+        "acr",
+        "Average convergence rate (ACR)",
+        ["Algorithm"] + list(res.tasks) + ["Average rank"],
+        md_rows,
+        header + ["average_rank"],
+        csv_rows,
+        notes,
+    )
 
 
 def failures_table(res: Results, algos) -> Table:
@@ -508,9 +580,11 @@ def failures_table(res: Results, algos) -> Table:
                     md_rows.append([display_name(a), t, str(g), str(n), str(failed), str(fb)])
     total_failed = sum(r[4] for r in csv_rows)
     total_fb = sum(r[5] for r in csv_rows)
-    notes = [f"Failed trainings: {total_failed}; bodies from the random-sampler fallback: {total_fb}, of "
-             f"{sum(r[3] for r in csv_rows)} evaluations. Policy: {FAILURE_POLICY}. The fallback fills a "
-             "generation when the model's draws hold too few new valid bodies; it changes CFTA and MDS."]
+    notes = [
+        f"Failed trainings: {total_failed}; bodies from the random-sampler fallback: {total_fb}, of "
+        f"{sum(r[3] for r in csv_rows)} evaluations. Policy: {FAILURE_POLICY}. The fallback fills a "
+        "generation when the model's draws hold too few new valid bodies; it changes CFTA and MDS."
+    ]
     return Table("failures", "Failed trainings and proposal fallback", header, md_rows, header, csv_rows, notes)
 
 
@@ -532,12 +606,15 @@ def ablation_table(res: Results) -> Table:
             row.append(str(len(trs)))
         md_rows.append(md)
         csv_rows.append(row)
-    header = ["algo", "name"] + [f"{t}_{c}" for t in res.tasks
-                                 for c in ("best_mean", "best_std", "average_mean", "average_std", "seeds")]
-    notes = ["Best = best fitness at the last evaluation, average = CFTA at the last evaluation (mean fitness of "
-             "all evaluations); mean ± sample standard deviation (ddof 1) over seeds (paper Supp. Table "
-             f"ablation). {MISSING} = no runs.",
-             seeds_note(res, algos) if algos else "No MISCO runs given."]
+    header = ["algo", "name"] + [
+        f"{t}_{c}" for t in res.tasks for c in ("best_mean", "best_std", "average_mean", "average_std", "seeds")
+    ]
+    notes = [
+        "Best = best fitness at the last evaluation, average = CFTA at the last evaluation (mean fitness of "
+        "all evaluations); mean ± sample standard deviation (ddof 1) over seeds (paper Supp. Table "
+        f"ablation). {MISSING} = no runs.",
+        seeds_note(res, algos) if algos else "No MISCO runs given.",
+    ]
     md_header = ["Algorithm"] + [f"{t} {c}" for t in res.tasks for c in ("best", "average")]
     return Table("ablation", "Ablations of MISCO-A and MISCO-B", md_header, md_rows, header, csv_rows, notes)
 
@@ -546,6 +623,7 @@ def ablation_table(res: Results) -> Table:
 def algo_colours(algos) -> dict:
     """A fixed colour per display name, so an algorithm looks the same in every figure."""
     import matplotlib
+
     cmap = matplotlib.colormaps["tab10" if len(algos) <= 10 else "tab20"]
     return {display_name(a): cmap(i % cmap.N) for i, a in enumerate(algos)}
 
@@ -560,8 +638,7 @@ def curves(res: Results, algos, task, warn) -> tuple[dict, dict]:
         trs, rs = res.cells[(a, task)], res.runs[(a, task)]
         n = min(tr.fitness.size for tr in trs)
         if any(tr.fitness.size != n for tr in trs):
-            warn(f"{a} on {task}: seeds have {sorted({tr.fitness.size for tr in trs})} evaluations; curves stop "
-                 f"at {n}")
+            warn(f"{a} on {task}: seeds have {sorted({tr.fitness.size for tr in trs})} evaluations; curves stop at {n}")
         per = min([r.pop_size for r in rs if r.pop_size] or [1])
         f = np.stack([tr.fitness[:n] for tr in trs])
         x, b = metrics.best_fitness_curve(f, per=per)
@@ -573,8 +650,12 @@ def curves(res: Results, algos, task, warn) -> tuple[dict, dict]:
 def radar_values(res: Results, algos, metric) -> tuple[dict, list, str]:
     """Per algorithm, each task's mean `metric` divided by MISCO-A's (or the best algorithm's when MISCO-A is
     absent); tasks without a positive reference are left out. Returns (values, tasks, title suffix)."""
-    means = {(a, t): float(np.mean([metric(tr) for tr in res.cells[(a, t)]]))
-             for a in algos for t in res.tasks if res.has(a, t)}
+    means = {
+        (a, t): float(np.mean([metric(tr) for tr in res.cells[(a, t)]]))
+        for a in algos
+        for t in res.tasks
+        if res.has(a, t)
+    }
     if "misco-a" in algos:
         ref = {t: means.get(("misco-a", t)) for t in res.tasks}
         how = "each task divided by MISCO-A's (= 1)"
@@ -585,8 +666,11 @@ def radar_values(res: Results, algos, metric) -> tuple[dict, list, str]:
     dropped = [t for t in res.tasks if t not in tasks]
     if dropped:
         how += f"; left out, no positive reference: {', '.join(dropped)}"
-    values = {display_name(a): np.asarray([means.get((a, t), np.nan) / ref[t] for t in tasks]) for a in algos
-              if any((a, t) in means for t in tasks)}
+    values = {
+        display_name(a): np.asarray([means.get((a, t), np.nan) / ref[t] for t in tasks])
+        for a in algos
+        if any((a, t) in means for t in tasks)
+    }
     return values, tasks, how
 
 
@@ -601,6 +685,7 @@ class Report:
 def make_report(paths, out: str, band: str = "minmax", include_ablations: bool = False, log=None) -> Report:
     """Tables and figures for the runs under `paths`, written atomically into `out` (paths printed to `log`,
     default stderr)."""
+
     def say(msg):
         print(msg, file=log or sys.stderr)
 
@@ -621,8 +706,14 @@ def make_report(paths, out: str, band: str = "minmax", include_ablations: bool =
         written[name] = path
         say(path)
 
-    tables = [best_fitness_table(res, main), average_fitness_table(res, main), mds_table(res, main),
-              acr_table(res, main), ablation_table(res), failures_table(res, res.algos)]
+    tables = [
+        best_fitness_table(res, main),
+        average_fitness_table(res, main),
+        mds_table(res, main),
+        acr_table(res, main),
+        ablation_table(res),
+        failures_table(res, res.algos),
+    ]
     for tb in tables:
         write(f"{tb.name}.md", f"{tb.name}.md", tb.markdown().encode())
         write(f"{tb.name}.csv", f"{tb.name}.csv", tb.csv().encode())
@@ -635,28 +726,48 @@ def make_report(paths, out: str, band: str = "minmax", include_ablations: bool =
         if not algos_t:
             continue
         best, avg = curves(res, algos_t, t, warn)
-        for key, data, ylabel in (("best_fitness", best, "best fitness so far"),
-                                  ("cfta", avg, "CFTA (mean fitness so far)")):
+        for key, data, ylabel in (
+            ("best_fitness", best, "best fitness so far"),
+            ("cfta", avg, "CFTA (mean fitness so far)"),
+        ):
             path = os.path.join(fig, f"{key}_{t}.png")
-            viz.plot_band_curves(data, path, ylabel, xlabel="evaluations", integer_x=True,
-                                 title=f"{t}: {ylabel}, mean over seeds ({band_text})", band=band, colours=colours)
+            viz.plot_band_curves(
+                data,
+                path,
+                ylabel,
+                xlabel="evaluations",
+                integer_x=True,
+                title=f"{t}: {ylabel}, mean over seeds ({band_text})",
+                band=band,
+                colours=colours,
+            )
             written[f"{key}_{t}.png"] = path
             say(path)
-        kdes = {display_name(a): metrics.fitness_kde(np.concatenate([tr.fitness for tr in res.cells[(a, t)]]))
-                for a in algos_t}
+        kdes = {
+            display_name(a): metrics.fitness_kde(np.concatenate([tr.fitness for tr in res.cells[(a, t)]]))
+            for a in algos_t
+        }
         path = os.path.join(fig, f"kde_{t}.png")
-        viz.plot_band_curves(kdes, path, "density", xlabel="fitness", band="none", colours=colours,
-                             title=f"{t}: fitness KDE, all evaluations of all seeds pooled")
+        viz.plot_band_curves(
+            kdes,
+            path,
+            "density",
+            xlabel="fitness",
+            band="none",
+            colours=colours,
+            title=f"{t}: fitness KDE, all evaluations of all seeds pooled",
+        )
         written[f"kde_{t}.png"] = path
         say(path)
-    for key, metric, what in (("radar_best", final_best, "best fitness"),
-                              ("radar_average", final_cfta, "average fitness (CFTA)")):
+    for key, metric, what in (
+        ("radar_best", final_best, "best fitness"),
+        ("radar_average", final_cfta, "average fitness (CFTA)"),
+    ):
         values, tasks, how = radar_values(res, main, metric)
         if not tasks:
             warn(f"{key}.png is empty: no task has a positive reference value to divide by")
         path = os.path.join(fig, f"{key}.png")
-        viz.plot_radar(values, tasks, path, title=textwrap.fill(f"{what}, mean over seeds, {how}", 70),
-                       colours=colours)
+        viz.plot_radar(values, tasks, path, title=textwrap.fill(f"{what}, mean over seeds, {how}", 70), colours=colours)
         written[f"{key}.png"] = path
         say(path)
     return Report(written, {tb.name: tb for tb in tables}, res)
@@ -664,15 +775,24 @@ def make_report(paths, out: str, band: str = "minmax", include_ablations: bool =
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__)
-    p.add_argument("runs", nargs="+", metavar="RUN_DIR",
-                   help="run directories of python -m experiments.run, or folders holding them (searched one or "
-                        "two levels down)")
+    p.add_argument(
+        "runs",
+        nargs="+",
+        metavar="RUN_DIR",
+        help="run directories of python -m experiments.run, or folders holding them (searched one or two levels down)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="folder for the tables (md, csv) and figures/")
-    p.add_argument("--band", choices=["minmax", "std", "none"], default="minmax",
-                   help="band over seeds around the mean curves (default min-max)")
-    p.add_argument("--include-ablations", action="store_true",
-                   help="also put the MISCO ablations in the comparison tables and figures (they are always in "
-                        "ablation.md)")
+    p.add_argument(
+        "--band",
+        choices=["minmax", "std", "none"],
+        default="minmax",
+        help="band over seeds around the mean curves (default min-max)",
+    )
+    p.add_argument(
+        "--include-ablations",
+        action="store_true",
+        help="also put the MISCO ablations in the comparison tables and figures (they are always in ablation.md)",
+    )
     return p
 
 

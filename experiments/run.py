@@ -1,4 +1,5 @@
 """The main job: a MISCO run with checkpoints, logs, pictures and plots. `python -m experiments.run --help`."""
+
 from __future__ import annotations
 
 import argparse
@@ -8,21 +9,45 @@ import time
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.eda import GROUPS
-from misco_jax.runs import (PRESET_TASKS, PRESETS, Run, RunError, add_algorithm_flags, add_physics_flag, algorithm_flags,
-                            build_config, default_out, print_summary, recorded_physics)
+from misco_jax.runs import (
+    PRESET_TASKS,
+    PRESETS,
+    Run,
+    RunError,
+    add_algorithm_flags,
+    add_physics_flag,
+    algorithm_flags,
+    build_config,
+    default_out,
+    print_summary,
+    recorded_physics,
+)
 from misco_jax.runtime import configure_command_line
 from misco_jax.sharding import population_mesh
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__)
-    p.add_argument("--algo", default="misco-a", choices=registry.ALGORITHMS, metavar="ALGO",
-                   help="one of: " + ", ".join(registry.ALGORITHMS))
-    p.add_argument("--tasks", default=None, help=f"a group ({', '.join(GROUPS)}) or comma-separated task names "
-                   "(default: the preset's: " + ", ".join(f"{k} {v}" for k, v in PRESET_TASKS.items()) + ")")
-    p.add_argument("--preset", default="smoke", choices=sorted(PRESETS),
-                   help="paper: the full budget (group g1 by default); smoke (default): Walker-v0, 6 bodies, 3 "
-                        "generations, 10 PPO updates per body, about 5 minutes on a 2-core CPU; tiny: seconds, for tests")
+    p.add_argument(
+        "--algo",
+        default="misco-a",
+        choices=registry.ALGORITHMS,
+        metavar="ALGO",
+        help="one of: " + ", ".join(registry.ALGORITHMS),
+    )
+    p.add_argument(
+        "--tasks",
+        default=None,
+        help=f"a group ({', '.join(GROUPS)}) or comma-separated task names "
+        "(default: the preset's: " + ", ".join(f"{k} {v}" for k, v in PRESET_TASKS.items()) + ")",
+    )
+    p.add_argument(
+        "--preset",
+        default="smoke",
+        choices=sorted(PRESETS),
+        help="paper: the full budget (group g1 by default); smoke (default): Walker-v0, 6 bodies, 4 "
+        "generations, 10 PPO updates per body, a few minutes on a 2-core CPU; tiny: seconds, for tests",
+    )
     p.add_argument("--generations", type=int, default=None, help="override the preset's generations")
     p.add_argument("--seed", type=int, default=0)
     add_algorithm_flags(p)
@@ -34,8 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def make_config(args, physics: str = "fast"):
-    return build_config(args.algo, args.tasks, args.preset, args.generations, physics=physics,
-                        **algorithm_flags(args))
+    return build_config(args.algo, args.tasks, args.preset, args.generations, physics=physics, **algorithm_flags(args))
 
 
 def main(argv=None) -> int:
@@ -61,15 +85,30 @@ def main(argv=None) -> int:
         return 2
 
     from tqdm import tqdm
+
     t_start = time.perf_counter()
     total = config.budget * len(config.tasks)
-    bar = tqdm(total=total, initial=run.evaluations(), desc=f"{args.algo} evaluations", unit="eval", file=sys.stderr,
-               disable=args.no_progress)
+    bar = tqdm(
+        total=total,
+        initial=run.evaluations(),
+        desc=f"{args.algo} evaluations",
+        unit="eval",
+        file=sys.stderr,
+        disable=args.no_progress,
+    )
     mesh = population_mesh()
     while not run.done:
-        train_bar = tqdm(total=config.ppo.num_updates * len(config.tasks), desc=f"gen {int(run.state.generation)} PPO",
-                         unit="update", file=sys.stderr, leave=False, disable=args.no_progress)
-        [(state, report)] = run_generation([(run.algo, run.state)], mesh=mesh, progress=lambda n, _: train_bar.update(n))
+        train_bar = tqdm(
+            total=config.ppo.num_updates * len(config.tasks),
+            desc=f"gen {int(run.state.generation)} PPO",
+            unit="update",
+            file=sys.stderr,
+            leave=False,
+            disable=args.no_progress,
+        )
+        [(state, report)] = run_generation(
+            [(run.algo, run.state)], mesh=mesh, progress=lambda n, _: train_bar.update(n)
+        )
         train_bar.close()
         message = run.record_generation(state, report)
         bar.update(run.evaluations() - bar.n)

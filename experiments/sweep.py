@@ -5,10 +5,12 @@ both), under `--out`. The runs advance in lockstep, one generation at a time: th
 proposes for a task are concatenated into one population-PPO batch (runs that differ only in seed or
 algorithm share shapes, so their seeds are vmapped together), and that batch is split into one slice per
 device of a 'bodies' mesh (`shard_map`), each device training its slice; a body's result equals a
-single-device run's up to float32 rounding of the network maths (tested with 4 host devices). Across hosts, start one process per host with --coordinator,
+single-device run's up to float32 rounding of the network maths (tested with 4 host devices). Across
+hosts, start one process per host with --coordinator,
 --num-processes and --process-id (`jax.distributed.initialize`): the mesh then spans every host's devices,
 each process proposes the same bodies (every run is deterministic), trains its shard, and process 0
 writes the files. A killed sweep continues with --resume; runs that had finished are left as they are."""
+
 from __future__ import annotations
 
 import argparse
@@ -24,15 +26,26 @@ import jax
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.eda import GROUPS
-from misco_jax.runs import (PRESETS, Run, RunError, add_algorithm_flags, add_physics_flag, algorithm_flags, build_config,
-                            changed_flags, print_summary, recorded_physics)
+from misco_jax.runs import (
+    PRESETS,
+    Run,
+    RunError,
+    add_algorithm_flags,
+    add_physics_flag,
+    algorithm_flags,
+    build_config,
+    changed_flags,
+    print_summary,
+    recorded_physics,
+)
 from misco_jax.runtime import configure_command_line
 from misco_jax.sharding import population_mesh
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.sweep", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--algos", required=True, help="comma-separated: " + ", ".join(registry.ALGORITHMS))
     p.add_argument("--groups", default="g1", help=f"comma-separated groups ({', '.join(GROUPS)}) or single tasks")
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
@@ -42,8 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_physics_flag(p)
     p.add_argument("--out", default=os.path.join("runs", "sweep"), help="folder holding one run directory per run")
     p.add_argument("--resume", action="store_true", help="continue the sweep in --out")
-    p.add_argument("--devices", type=int, default=None,
-                   help="use the first N devices of this host (default: every device of every process)")
+    p.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        help="use the first N devices of this host (default: every device of every process)",
+    )
     p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0, for a multi-host sweep")
     p.add_argument("--num-processes", type=int, default=None)
     p.add_argument("--process-id", type=int, default=None)
@@ -77,18 +94,22 @@ def main(argv=None) -> int:
     runs = []
     try:
         for algo, group, seed in itertools.product(algos, groups, args.seeds):
-            config = build_config(algo, group, args.preset, args.generations, physics=args.physics or "fast",
-                                  **algorithm_flags(args))
+            config = build_config(
+                algo, group, args.preset, args.generations, physics=args.physics or "fast", **algorithm_flags(args)
+            )
             out = os.path.join(args.out, run_name(config, group, seed))
             resume = args.resume and os.path.exists(os.path.join(out, "config.json"))
             physics = recorded_physics(out, args.physics) if resume else (args.physics or "fast")
             if physics != config.ppo.physics:
-                config = build_config(algo, group, args.preset, args.generations, physics=physics,
-                                      **algorithm_flags(args))
+                config = build_config(
+                    algo, group, args.preset, args.generations, physics=physics, **algorithm_flags(args)
+                )
             runs.append(Run(out, config, args.preset, seed, resume, write=primary))
         if len({r.config.ppo.physics for r in runs}) > 1:
-            raise ValueError("the sweep's runs train in different physics (runs from before --physics resume in "
-                             "exact); pass --physics, or sweep them apart")
+            raise ValueError(
+                "the sweep's runs train in different physics (runs from before --physics resume in "
+                "exact); pass --physics, or sweep them apart"
+            )
     except ValueError as e:
         parser.error(str(e))
     except RunError as e:
@@ -97,7 +118,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
-    devices = jax.devices() if args.devices is None else jax.local_devices()[:args.devices]
+    devices = jax.devices() if args.devices is None else jax.local_devices()[: args.devices]
     if args.devices is not None and len(devices) < args.devices:
         parser.error(f"--devices {args.devices}: only {len(devices)} local devices")
     mesh = population_mesh(devices)

@@ -1,4 +1,5 @@
 """Train PPO controllers for a list of bodies in one task: `python -m experiments.train --help`."""
+
 from __future__ import annotations
 
 import argparse
@@ -44,8 +45,9 @@ def parse_bodies(text: str) -> list[np.ndarray]:
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__)
-    p.add_argument("--task", required=True, choices=sorted(TASKS), metavar="TASK",
-                   help="EvoGym task: " + ", ".join(sorted(TASKS)))
+    p.add_argument(
+        "--task", required=True, choices=sorted(TASKS), metavar="TASK", help="EvoGym task: " + ", ".join(sorted(TASKS))
+    )
     p.add_argument("--bodies", required=True, help="JSON list of bodies (lists of rows), or a .json file")
     p.add_argument("--updates", type=int, default=1001, help="PPO updates per body (MISCO: 1001)")
     p.add_argument("--seeds", type=int, nargs="+", default=[1], help="one trainer per body and seed")
@@ -53,10 +55,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--protocol", choices=PROTOCOLS, default="max_eval")
     p.add_argument("--final-episodes", type=int, default=1, help="episodes averaged by --protocol final")
     p.add_argument("--eval-interval", type=int, default=50)
-    p.add_argument("--bootstrap-truncation", action="store_true",
-                   help="bootstrap from the value at time limits instead of treating them as terminal")
-    p.add_argument("--physics", choices=PHYSICS, default="fast",
-                   help="the simulator: fast (default) or exact (EvoGym's float64 bits, slower)")
+    p.add_argument(
+        "--bootstrap-truncation",
+        action="store_true",
+        help="bootstrap from the value at time limits instead of treating them as terminal",
+    )
+    p.add_argument(
+        "--physics",
+        choices=PHYSICS,
+        default="fast",
+        help="the simulator: fast (default) or exact (EvoGym's float64 bits, slower)",
+    )
     p.add_argument("--json", action="store_true", help="print the results list as the last line of stdout")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -67,10 +76,14 @@ def main(argv=None) -> list[dict]:
     misco_jax.configure(x64=True)  # float64 host code (the command line configures the rest, below)
     try:
         bodies = parse_bodies(args.bodies)
-        config = PPOConfig(num_updates=args.updates, eval_interval=args.eval_interval, protocol=args.protocol,
-                           final_episodes=args.final_episodes,
-                           hyper=PPOHyperparams(bootstrap_truncation=float(args.bootstrap_truncation)),
-                           physics=args.physics)
+        config = PPOConfig(
+            num_updates=args.updates,
+            eval_interval=args.eval_interval,
+            protocol=args.protocol,
+            final_episodes=args.final_episodes,
+            hyper=PPOHyperparams(bootstrap_truncation=float(args.bootstrap_truncation)),
+            physics=args.physics,
+        )
     except ValueError as e:
         build_parser().error(str(e))
     height = max(5, *(b.shape[0] for b in bodies))
@@ -86,11 +99,13 @@ def main(argv=None) -> list[dict]:
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
+
         bar = tqdm(total=config.num_updates, desc=f"PPO {args.task} x{len(members)}", unit="update", file=sys.stderr)
     t0 = time.perf_counter()
     # the members split over every device (on a CPU, one host device per core): one process, every core
-    controllers, fitness, metrics = train(keys, env, env_params, config, mesh=population_mesh(),
-                                          progress=(lambda n, _: bar.update(n)) if bar else None)
+    controllers, fitness, metrics = train(
+        keys, env, env_params, config, mesh=population_mesh(), progress=(lambda n, _: bar.update(n)) if bar else None
+    )
     seconds = time.perf_counter() - t0
     if bar:
         bar.close()
@@ -100,8 +115,14 @@ def main(argv=None) -> list[dict]:
         one = jax.tree.map(lambda x: x[i], controllers)
         params_i = jax.tree.map(lambda x: x[i], env_params.body)
         rel = os.path.join("controllers", f"body{bi}_seed{seed}.npz")
-        arrays = export_controller(env, env_params.replace(body=params_i), one, bodies[bi],
-                                   obs_clip=config.hyper.obs_clip, obs_eps=config.hyper.norm_eps)
+        arrays = export_controller(
+            env,
+            env_params.replace(body=params_i),
+            one,
+            bodies[bi],
+            obs_clip=config.hyper.obs_clip,
+            obs_eps=config.hyper.norm_eps,
+        )
         save_controller(os.path.join(args.out, rel), arrays)
         exported.append(LoadedController(arrays, rel))
         paths.append(rel)
@@ -111,22 +132,35 @@ def main(argv=None) -> list[dict]:
     results = []
     for i, (bi, seed) in enumerate(members):
         rel = paths[i]
-        results.append({
-            "task": args.task, "body": bodies[bi].tolist(), "seed": seed, "fitness": float(fitness[i]),
-            "final_return": float(final_returns[i]),
-            "final_return_in_graph": float(metrics["final_return"][i]), "controller": rel, "protocol": args.protocol,
-            "updates": config.num_updates, "env_steps": config.env_steps,
-            "eval_updates": metrics["eval_updates"].tolist(),
-            "eval_returns": [None if np.isnan(v) else float(v) for v in metrics["eval_return"][i]],
-            "contact_overflow": bool(metrics["contact_overflow"][i]), "train_seconds": seconds,
-        })
+        results.append(
+            {
+                "task": args.task,
+                "body": bodies[bi].tolist(),
+                "seed": seed,
+                "fitness": float(fitness[i]),
+                "final_return": float(final_returns[i]),
+                "final_return_in_graph": float(metrics["final_return"][i]),
+                "controller": rel,
+                "protocol": args.protocol,
+                "updates": config.num_updates,
+                "env_steps": config.env_steps,
+                "eval_updates": metrics["eval_updates"].tolist(),
+                "eval_returns": [None if np.isnan(v) else float(v) for v in metrics["eval_return"][i]],
+                "contact_overflow": bool(metrics["contact_overflow"][i]),
+                "train_seconds": seconds,
+            }
+        )
         if results[-1]["contact_overflow"]:
-            print(f"warning: body {bi} seed {seed}: a contact buffer overflowed during training; raise "
-                  "Capacity(contacts=...) for exact physics", file=sys.stderr)
+            print(
+                f"warning: body {bi} seed {seed}: a contact buffer overflowed during training; raise "
+                "Capacity(contacts=...) for exact physics",
+                file=sys.stderr,
+            )
     atomic_write_json(os.path.join(args.out, "results.json"), results)
     for r in results:
-        print(f"body {r['controller']}: fitness {r['fitness']:.4f}, final_return {r['final_return']:.4f}",
-              file=sys.stderr)
+        print(
+            f"body {r['controller']}: fitness {r['fitness']:.4f}, final_return {r['final_return']:.4f}", file=sys.stderr
+        )
     print(f"{len(results)} controllers, {seconds:.1f} s, written to {args.out}/results.json", file=sys.stderr)
     if args.json:
         print(json.dumps(results))

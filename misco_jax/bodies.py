@@ -2,6 +2,7 @@
 
 The one home of these rules, at the bottom of the import graph (numpy and jax only): the simulator validates
 user bodies with them and every design algorithm proposes, checks, hashes and encodes bodies through them."""
+
 from __future__ import annotations
 
 from typing import Sequence
@@ -89,10 +90,12 @@ SAMPLER_WEIGHTS = (0.6, 0.2, 0.2, 0.2, 0.2)  # EvoGym's default (empty, rigid, s
 MUTATION_PRIOR = np.array([0.6, 0.2, 0.2, 0.2, 0.2]) / 1.4  # EvoGym's mutate draws a new material from this
 
 
-def sample_robot(rng: np.random.Generator, shape: Sequence[int] = SHAPE, weights=SAMPLER_WEIGHTS,
-                 max_tries: int = 100_000) -> np.ndarray:
+def sample_robot(
+    rng: np.random.Generator, shape: Sequence[int] = SHAPE, weights=SAMPLER_WEIGHTS, max_tries: int = 100_000
+) -> np.ndarray:
     """EvoGym's sample_robot rules: i.i.d. cells from `weights`, whole-grid rejection until the body is
-    connected and has an actuator (model §8). Uses a numpy Generator instead of Python's `random`."""
+    connected and has an actuator (docs/evogym.md#body-sampler). Uses a numpy Generator instead of Python's
+    `random`."""
     w = np.asarray(weights, dtype=np.float64)
     if w.shape != (5,) or np.any(w < 0) or w[3] + w[4] <= 0 or w[1:].sum() <= 0:
         raise ValueError("weights must be 5 non-negative numbers with a non-zero actuator and non-empty weight")
@@ -106,8 +109,9 @@ def sample_robot(rng: np.random.Generator, shape: Sequence[int] = SHAPE, weights
     raise RuntimeError(f"sample_robot found no valid body in {max_tries} draws")
 
 
-def draw_unique(draw, count: int, seen: set, *, max_tries: int = 100_000, exhausted: str = "raise",
-                shape: Sequence[int] = SHAPE) -> np.ndarray:
+def draw_unique(
+    draw, count: int, seen: set, *, max_tries: int = 100_000, exhausted: str = "raise", shape: Sequence[int] = SHAPE
+) -> np.ndarray:
     """Up to `count` bodies from draw() (a valid body, or None for a failed draw) whose hashes are not in
     `seen`, in draw order; `seen` gains them. After `max_tries` draws it raises (exhausted="raise") or
     returns what it found ("stop"), so a crowded design space can never hang a run. Returns (n, H, W)."""
@@ -124,8 +128,9 @@ def draw_unique(draw, count: int, seen: set, *, max_tries: int = 100_000, exhaus
             seen.add(h)
             out.append(body)
     if len(out) < count and exhausted == "raise":
-        raise RuntimeError(f"found only {len(out)} of {count} new valid bodies in {max_tries} draws; the "
-                           "design space is exhausted")
+        raise RuntimeError(
+            f"found only {len(out)} of {count} new valid bodies in {max_tries} draws; the design space is exhausted"
+        )
     return np.stack(out) if out else np.zeros((0,) + tuple(shape), np.int64)
 
 

@@ -1,4 +1,5 @@
 """Atomic file writes: results are written to a temporary file in the same folder, then renamed."""
+
 from __future__ import annotations
 
 import json

@@ -1,4 +1,5 @@
 """Evaluation metrics of the MISCO paper (best fitness, CFTA, fitness KDE, MDS, ACR) as pure NumPy functions."""
+
 from __future__ import annotations
 
 import math
@@ -26,6 +27,7 @@ __all__ = [
 
 
 # ----------------------------------------------------------------------------------------- validation
+
 
 def _finite_array(x, name: str, ndims: Iterable[int] = (1,)) -> np.ndarray:
     """`x` as a float64 array with ndim in `ndims`, non-empty along every axis and free of NaN/inf."""
@@ -78,12 +80,12 @@ def _bodies(bodies) -> np.ndarray:
             raise ValueError(f"bodies must hold integer material codes 0..{N_MATERIALS - 1}, got non-integer values")
     b = b.astype(np.int64)
     if b.min() < 0 or b.max() >= N_MATERIALS:
-        raise ValueError(f"bodies must hold material codes 0..{N_MATERIALS - 1}, got values in "
-                         f"[{b.min()}, {b.max()}]")
+        raise ValueError(f"bodies must hold material codes 0..{N_MATERIALS - 1}, got values in [{b.min()}, {b.max()}]")
     return b
 
 
 # ----------------------------------------------------------------------------------------- best fitness
+
 
 def best_so_far(fitness: ArrayLike) -> np.ndarray:
     """Running maximum of fitness in evaluation order: out[..., N-1] = max_{i <= N} f_i.
@@ -117,6 +119,7 @@ def best_fitness_curve(fitness: ArrayLike, per: int = 25):
 
 # ----------------------------------------------------------------------------------------- CFTA
 
+
 def cfta(fitness: ArrayLike) -> np.ndarray:
     """Cumulative fitness time average: CFTA(N) = (1/N) * sum_{i <= N} f_i in evaluation order.
 
@@ -130,6 +133,7 @@ def cfta(fitness: ArrayLike) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------- KDE
+
 
 def fitness_kde(fitness: ArrayLike, grid: ArrayLike | None = None, bandwidth="scott", n_grid: int = 512):
     """Gaussian kernel density estimate of a 1-D fitness sample; returns `(grid, density)`.
@@ -175,12 +179,13 @@ def fitness_kde(fitness: ArrayLike, grid: ArrayLike | None = None, bandwidth="sc
     norm = 1.0 / (n * h * math.sqrt(2.0 * math.pi))
     chunk = max(1, 2_000_000 // max(g.size, 1))  # bound the (grid x chunk) temporary
     for start in range(0, n, chunk):
-        z = (g[:, None] - f[None, start:start + chunk]) / h
+        z = (g[:, None] - f[None, start : start + chunk]) / h
         density += np.exp(-0.5 * z * z).sum(axis=1)
     return g, density * norm
 
 
 # ----------------------------------------------------------------------------------------- MDS
+
 
 def morphological_variance(bodies: ArrayLike) -> float:
     """MV = sum over voxel positions of Var(material code at that position), population variance (ddof 0).
@@ -274,6 +279,7 @@ def high_performer_threshold(fitness_pools, q: float = 0.95) -> float:
 
 # ----------------------------------------------------------------------------------------- ACR
 
+
 def estimate_f_star(fitness_pools) -> float:
     """f* estimate for ACR: the best fitness any method and seed found on the task (max of the pool).
 
@@ -306,8 +312,10 @@ def acr_curve(best_per_generation: ArrayLike, f_star: float) -> np.ndarray:
     fs = _finite_scalar(f_star, "f_star")
     b = np.maximum.accumulate(b, axis=-1)
     if (b > fs).any():
-        raise ValueError(f"f_star = {fs} is below the best fitness given ({b.max()}); f_star must be the "
-                         "best fitness found by any method and seed on the task")
+        raise ValueError(
+            f"f_star = {fs} is below the best fitness given ({b.max()}); f_star must be the "
+            "best fitness found by any method and seed on the task"
+        )
     e = fs - b
     if e.ndim == 2:
         e = e.mean(axis=0)

@@ -24,11 +24,11 @@ replayed in exact physics with each action scaled by (1 + EPS u), u uniform in [
 the case's name: a case whose null drifts past 1e-4 in a first-50-step statistic is decided by an
 exact tie there, and --level fast leaves it out of that statistic. Exit status 1 when a target is
 missed. Units are sim units (a voxel is 0.1)."""
+
 from __future__ import annotations
 
 import argparse
 import glob
-import json
 import os
 import sys
 import zlib
@@ -36,16 +36,37 @@ import zlib
 import numpy as np
 
 SHORT = 50
-CHECK = {"pos_short_median": 1e-3, "pos_short_p90": 2e-2, "com_end_median": 0.10, "com_end_p90": 0.50,
-         "reward_median": 0.05, "reward_p90": 1.00, "length_match": 0.90, "obs_short_median": 1e-2,
-         "obs_reset_p90": 5e-3}
-STRICT = {"pos_short_median": 1e-6, "pos_short_p90": 1e-4, "com_end_median": 1e-4, "com_end_p90": 1e-2,
-          "reward_median": 1e-4, "reward_p90": 1e-2, "length_match": 0.97, "vel_short_median": 1e-5,
-          "obs_short_median": 1e-5, "obs_short_p90": 1e-4, "obs_reset_p90": 5e-3, "pkg_short_median": 1e-5,
-          "obj_short_median": 1e-5}
+CHECK = {
+    "pos_short_median": 1e-3,
+    "pos_short_p90": 2e-2,
+    "com_end_median": 0.10,
+    "com_end_p90": 0.50,
+    "reward_median": 0.05,
+    "reward_p90": 1.00,
+    "length_match": 0.90,
+    "obs_short_median": 1e-2,
+    "obs_reset_p90": 5e-3,
+}
+STRICT = {
+    "pos_short_median": 1e-6,
+    "pos_short_p90": 1e-4,
+    "com_end_median": 1e-4,
+    "com_end_p90": 1e-2,
+    "reward_median": 1e-4,
+    "reward_p90": 1e-2,
+    "length_match": 0.97,
+    "vel_short_median": 1e-5,
+    "obs_short_median": 1e-5,
+    "obs_short_p90": 1e-4,
+    "obs_reset_p90": 5e-3,
+    "pkg_short_median": 1e-5,
+    "obj_short_median": 1e-5,
+}
 SHORT_STATS = ("pos_short", "vel_short", "obs_short", "pkg_short", "obj_short")
-FAST = {**{k: v for k, v in CHECK.items() if not k.startswith(SHORT_STATS)},
-        **{k: v for k, v in STRICT.items() if k.startswith(SHORT_STATS)}}
+FAST = {
+    **{k: v for k, v in CHECK.items() if not k.startswith(SHORT_STATS)},
+    **{k: v for k, v in STRICT.items() if k.startswith(SHORT_STATS)},
+}
 LEVELS = {"strict": STRICT, "check": CHECK, "fast": FAST}
 TIE_DRIFT = 1e-4  # a null drift past this over the first 50 steps: the case is decided by an exact tie
 
@@ -77,9 +98,11 @@ def compare(ref, got: dict) -> dict:
     rp, gp = ref["robot_pos"], np.asarray(got["robot_pos"])
     n = min(len(rp), len(gp))
     h = min(n, _horizon(ref))
-    out = {"pos_short": _max_err(gp, rp, SHORT + 1),
-           "com_end": float(np.linalg.norm(gp[h - 1].mean(axis=-1) - rp[h - 1].mean(axis=-1))),
-           "below_plane": float(h < len(rp))}
+    out = {
+        "pos_short": _max_err(gp, rp, SHORT + 1),
+        "com_end": float(np.linalg.norm(gp[h - 1].mean(axis=-1) - rp[h - 1].mean(axis=-1))),
+        "below_plane": float(h < len(rp)),
+    }
     if "robot_vel" in ref.files:
         out["vel_short"] = _max_err(got["robot_vel"], ref["robot_vel"], SHORT + 1)
     if "reward" in ref.files:  # some cases (free falls) record positions only
@@ -93,14 +116,16 @@ def compare(ref, got: dict) -> dict:
     names = _objects(ref)
     if names:
         objs = got.get("objects", {})
-        out["obj_short"] = max(_max_err(objs[k], ref[f"object_pos__{k}"], SHORT + 1) if k in objs else float("inf")
-                               for k in names)
+        out["obj_short"] = max(
+            _max_err(objs[k], ref[f"object_pos__{k}"], SHORT + 1) if k in objs else float("inf") for k in names
+        )
     return out
 
 
 def replay_case(ref, physics: str | None = None, jitter: float = 0.0, seed: int = 0) -> dict:
     """`misco_jax.replay` of a case (its actions scaled by 1 + jitter * u where jitter > 0)."""
     from misco_jax.envs.replay import replay
+
     actions = np.asarray(ref["actions"], np.float64)
     if jitter:
         actions = actions * (1.0 + jitter * np.random.default_rng(seed).uniform(-1, 1, actions.shape))
@@ -108,6 +133,12 @@ def replay_case(ref, physics: str | None = None, jitter: float = 0.0, seed: int 
     if physics is not None:
         kw["physics"] = physics
     return replay(str(ref["task"]), ref["body"], actions, **kw)
+
+
+def task_targets(targets: dict) -> dict:
+    """The targets held per task: the medians. A 90th percentile of a task's few cases is their
+    maximum, and a share of matching lengths needs the pooled count (one case in 8 is 12.5 %)."""
+    return {k: v for k, v in targets.items() if k.endswith("_median")}
 
 
 def summarize(rows: list[dict], targets: dict, excluded: dict | None = None) -> dict:
@@ -135,13 +166,22 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m misco_jax.parity", description=__doc__.split("\n\n")[0])
     ap.add_argument("dirs", nargs="+", help="folders of recorded cases (.npz), or case files")
     from misco_jax.sim import PHYSICS
+
     ap.add_argument("--physics", choices=PHYSICS, default="exact")
-    ap.add_argument("--level", choices=sorted(LEVELS), default=None,
-                    help="targets to hold (default: strict for exact physics, fast for fast)")
+    ap.add_argument(
+        "--level",
+        choices=sorted(LEVELS),
+        default=None,
+        help="targets to hold (default: strict for exact physics, fast for fast)",
+    )
     ap.add_argument("--only", default=None, help="only cases whose file name contains this text")
     ap.add_argument("--limit", type=int, default=None, help="at most this many cases")
-    ap.add_argument("--null", type=float, default=None,
-                    help="the chaos null's action jitter (default 1e-12 at --level fast, else none)")
+    ap.add_argument(
+        "--null",
+        type=float,
+        default=None,
+        help="the chaos null's action jitter (default 1e-12 at --level fast, else none)",
+    )
     ap.add_argument("--json", default=None, help="write the per-case rows and the summaries here")
     a = ap.parse_args(argv)
     level = a.level or ("strict" if a.physics == "exact" else "fast")
@@ -151,6 +191,7 @@ def main(argv=None) -> int:
     if not files:
         ap.error(f"no .npz cases in {a.dirs}")
     import misco_jax
+
     misco_jax.configure(x64=True)
     rows, excluded = [], {}
     for f in files:
@@ -174,9 +215,11 @@ def main(argv=None) -> int:
     per_task = {}
     for task in sorted({r["task"] for r in rows}):
         task_rows = [r for r in rows if r["task"] == task and "error" not in r]
-        # per task the medians are held (a 90th percentile of a few cases is their maximum)
-        per_task[task] = summarize(task_rows, {k: v for k, v in targets.items() if not k.endswith("_p90")}, excluded)
-        print(f"{task:24s} " + ("met" if not per_task[task]["missed"] else "missed: " + "; ".join(per_task[task]["missed"])))
+        per_task[task] = summarize(task_rows, task_targets(targets), excluded)
+        print(
+            f"{task:24s} "
+            + ("met" if not per_task[task]["missed"] else "missed: " + "; ".join(per_task[task]["missed"]))
+        )
     errors = [r for r in rows if "error" in r]
     for r in errors:
         print(f"error: {r['case']}: {r['error']}")
@@ -184,13 +227,30 @@ def main(argv=None) -> int:
     if left_out:
         print("left out as tie-sensitive: " + "; ".join(f"{k} {len(v)}" for k, v in left_out.items()))
     ok = not errors and not pooled["missed"] and not any(t["missed"] for t in per_task.values())
-    print(f"{len(rows)} cases, {a.physics} physics, {level} targets: "
-          + ("met" if ok else "missed: " + "; ".join(pooled["missed"] + [f"{t}" for t, s in per_task.items()
-                                                                          if s["missed"]])))
+    print(
+        f"{len(rows)} cases, {a.physics} physics, {level} targets: "
+        + (
+            "met"
+            if ok
+            else "missed: " + "; ".join(pooled["missed"] + [f"{t}" for t, s in per_task.items() if s["missed"]])
+        )
+    )
     if a.json:
         from misco_jax.io import atomic_write_json
-        atomic_write_json(a.json, {"physics": a.physics, "level": level, "null": null, "rows": rows,
-                                   "pooled": pooled, "per_task": per_task, "left_out": left_out, "met": ok})
+
+        atomic_write_json(
+            a.json,
+            {
+                "physics": a.physics,
+                "level": level,
+                "null": null,
+                "rows": rows,
+                "pooled": pooled,
+                "per_task": per_task,
+                "left_out": left_out,
+                "met": ok,
+            },
+        )
     return 0 if ok else 1
 
 

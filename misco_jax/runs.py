@@ -4,6 +4,7 @@ the command lines (`experiments.run`, `experiments.sweep`) and by research code 
 A run directory holds config.json (the settings, checked on --resume), evaluations.jsonl (one line per
 trained body), pool.npz, checkpoints/ (orbax, data only), best/ (the best body per task: a picture, its
 controller and a GIF) and plots/."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -28,27 +29,38 @@ from misco_jax.rl.controller import LoadedController, actor_action, load_control
 PRESETS = {
     "paper": dict(pop_size=25, generations=40, ppo=PPOConfig()),
     "smoke": dict(pop_size=6, generations=4, ppo=PPOConfig(num_updates=10)),
-    "tiny": dict(pop_size=3, generations=2, vae_updates_low=2, vae_updates_high=4, max_draws=30,
-                 ppo=PPOConfig(num_envs=2, num_steps=16, num_minibatches=2, update_epochs=1, num_updates=2,
-                               eval_interval=1000)),
+    "tiny": dict(
+        pop_size=3,
+        generations=2,
+        vae_updates_low=2,
+        vae_updates_high=4,
+        max_draws=30,
+        ppo=PPOConfig(num_envs=2, num_steps=16, num_minibatches=2, update_epochs=1, num_updates=2, eval_interval=1000),
+    ),
 }
 PRESET_TASKS = {"paper": "g1", "smoke": "Walker-v0", "tiny": "g1"}  # --tasks when not given
 FORMAT = 1  # run-directory layout version, checked on --resume
-FAILURE_POLICY = ("a training that fails (a non-finite loss, controller parameter or return) is logged as fitness "
-                  "null with failed: true, kept in the pool as NaN, ranked below every real evaluation by every "
-                  "algorithm (never selected, an elite, a survivor or a GP point while a real one exists) and "
-                  "left out of every metric")
+FAILURE_POLICY = (
+    "a training that fails (a non-finite loss, controller parameter or return) is logged as fitness "
+    "null with failed: true, kept in the pool as NaN, ranked below every real evaluation by every "
+    "algorithm (never selected, an elite, a survivor or a GP point while a real one exists) and "
+    "left out of every metric"
+)
 
 
 # Settings that change what an algorithm does (the paper's readings of MISCO): the default (the authors'
 # code) first, then the alternatives, and what they mean. A run with another value is another method,
 # which the report keeps apart; algorithms without the setting ignore it.
 ALGORITHM_FLAG_CHOICES = {
-    "selection": (("code", "paper"), "MISCO: A-B balancing as coded (default) or the paper's fixed alpha = 0.7 "
-                                     "with softmax(f)"),
+    "selection": (
+        ("code", "paper"),
+        "MISCO: A-B balancing as coded (default) or the paper's fixed alpha = 0.7 with softmax(f)",
+    ),
     "nca_update": (("residual", "concat"), "MISCO's NCA update: the code's residual (default) or the paper's eq. 5"),
-    "attention_mask": (("code", "local"), "MISCO-attention: the code's inverted mask (default) or the paper's "
-                                          "neighbourhood"),
+    "attention_mask": (
+        ("code", "local"),
+        "MISCO-attention: the code's inverted mask (default) or the paper's neighbourhood",
+    ),
 }
 ALGORITHM_FLAGS = {k: choices[0] for k, (choices, _) in ALGORITHM_FLAG_CHOICES.items()}
 
@@ -66,8 +78,9 @@ def algorithm_flags(args) -> dict:
 
 def changed_flags(config: dict) -> dict:
     """The algorithm flags a config (as a dict) sets away from their defaults, by CLI name (e.g. nca-update)."""
-    return {k.replace("_", "-"): config[k] for k, default in ALGORITHM_FLAGS.items()
-            if k in config and config[k] != default}
+    return {
+        k.replace("_", "-"): config[k] for k, default in ALGORITHM_FLAGS.items() if k in config and config[k] != default
+    }
 
 
 def method_label(algo: str, config: dict) -> str:
@@ -83,8 +96,10 @@ def parse_tasks(text: str) -> tuple[str, ...]:
     tasks = tuple(ALIASES.get(t.strip(), t.strip()) for t in text.split(",") if t.strip())
     bad = [t for t in tasks if t not in TASKS]
     if bad or not tasks:
-        raise ValueError(f"unknown task(s) {bad or text!r}; use a group ({', '.join(GROUPS)}) or tasks from: "
-                         + ", ".join(sorted(TASKS)))
+        raise ValueError(
+            f"unknown task(s) {bad or text!r}; use a group ({', '.join(GROUPS)}) or tasks from: "
+            + ", ".join(sorted(TASKS))
+        )
     return tasks
 
 
@@ -93,7 +108,10 @@ def preset_fields(algo: str, preset: str, generations=None) -> dict:
     fields = dict(PRESETS[preset])
     if algo not in MISCO_ALGOS:
         import importlib
-        fields.update(getattr(importlib.import_module(registry.BASELINES[algo]), "PRESET_OVERRIDES", {}).get(preset, {}))
+
+        fields.update(
+            getattr(importlib.import_module(registry.BASELINES[algo]), "PRESET_OVERRIDES", {}).get(preset, {})
+        )
     if generations is not None:
         fields["generations"] = generations
     return fields
@@ -108,9 +126,13 @@ def build_config(algo: str, tasks: str, preset: str, generations=None, physics: 
 
 
 def add_physics_flag(parser) -> None:
-    parser.add_argument("--physics", choices=PHYSICS, default=None,
-                        help="the simulator PPO trains in: fast (default for a new run) or exact (EvoGym's float64 "
-                             "bits, slower); --resume keeps the run's own (exact for runs from before this flag)")
+    parser.add_argument(
+        "--physics",
+        choices=PHYSICS,
+        default=None,
+        help="the simulator PPO trains in: fast (default for a new run) or exact (EvoGym's float64 "
+        "bits, slower); --resume keeps the run's own (exact for runs from before this flag)",
+    )
 
 
 def recorded_physics(out: str, requested):
@@ -130,8 +152,9 @@ def _saved_physics(saved: dict) -> str:
 
 
 def config_record(config, preset: str, seed: int) -> dict:
-    rec = json.loads(json.dumps(dataclasses.asdict(config), default=lambda o: o.tolist() if hasattr(o, "tolist")
-                                else str(o)))
+    rec = json.loads(
+        json.dumps(dataclasses.asdict(config), default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o))
+    )
     return {"format": FORMAT, "preset": preset, "seed": seed, "config": rec}
 
 
@@ -156,10 +179,12 @@ class RunDir:
 
     def manager(self):
         import orbax.checkpoint as ocp
+
         return ocp.CheckpointManager(os.path.abspath(self.ckpt), options=ocp.CheckpointManagerOptions(max_to_keep=2))
 
     def save_state(self, state) -> None:
         import orbax.checkpoint as ocp
+
         mgr = self.manager()
         mgr.save(int(state.generation), args=ocp.args.StandardSave(state), force=True)
         mgr.wait_until_finished()
@@ -167,6 +192,7 @@ class RunDir:
 
     def load_state(self, template):
         import orbax.checkpoint as ocp
+
         mgr = self.manager()
         step_ = mgr.latest_step()
         if step_ is None:
@@ -175,8 +201,10 @@ class RunDir:
         try:
             state = mgr.restore(step_, args=ocp.args.StandardRestore(abstract))
         except Exception as e:  # orbax raises many types for truncated or foreign files
-            raise RuntimeError(f"{self.ckpt}/{step_}: checkpoint is corrupt or from an incompatible run "
-                               f"({type(e).__name__}: {str(e)[:300]}); nothing was changed") from None
+            raise RuntimeError(
+                f"{self.ckpt}/{step_}: checkpoint is corrupt or from an incompatible run "
+                f"({type(e).__name__}: {str(e)[:300]}); nothing was changed"
+            ) from None
         finally:
             mgr.close()
         if int(state.generation) != step_:
@@ -203,10 +231,17 @@ class RunDir:
 
 def write_pool(run: RunDir, state, tasks) -> None:
     import io
+
     pool = state.pool
     buf = io.BytesIO()
-    np.savez(buf, tasks=np.asarray(tasks), bodies=np.asarray(pool.bodies), fitness=np.asarray(pool.fitness),
-             generation=np.asarray(pool.generation), count=np.asarray(pool.count))
+    np.savez(
+        buf,
+        tasks=np.asarray(tasks),
+        bodies=np.asarray(pool.bodies),
+        fitness=np.asarray(pool.fitness),
+        generation=np.asarray(pool.generation),
+        count=np.asarray(pool.count),
+    )
     atomic_write_bytes(run.file("pool.npz"), buf.getvalue())
 
 
@@ -245,13 +280,14 @@ def rollout_frames(task: str, controller: LoadedController, every: int = 4, phys
     keep = [t for t in range(length) if t % every == every - 1 or t == length - 1]
     frames = np.concatenate([np.asarray(start)[None], np.asarray(pos)[keep]])
     cells = np.asarray(params.body.cell_points)  # robot cells first, movable objects after the capacity
-    robot_cells = cells[:int(np.count_nonzero(controller.body))]
+    robot_cells = cells[: int(np.count_nonzero(controller.body))]
     t_polys = np.asarray(env.terrain.points[0])[np.asarray(env.terrain.cell_points)]
-    return frames, robot_cells, cells[env.capacity.cells:], t_polys, float(np.sum(reward[:length]))
+    return frames, robot_cells, cells[env.capacity.cells :], t_polys, float(np.sum(reward[:length]))
 
 
 def write_artefacts(run: RunDir, config, rows: list[dict]) -> list[dict]:
     from misco_jax import metrics, viz
+
     summary = []
     curves_best, curves_cfta, kdes = {}, {}, {}
     for task in config.tasks:
@@ -269,17 +305,26 @@ def write_artefacts(run: RunDir, config, rows: list[dict]) -> list[dict]:
             # the best controller's deterministic episode in the run's physics and again in exact
             ctrl = load_controller(ctrl_path)
             frames, robot_cells, other_cells, t_polys, ret = rollout_frames(task, ctrl, physics=physics)
-            viz.save_rollout_gif(frames, ctrl.body, robot_cells, other_cells, t_polys, run.file("best", f"{task}.gif"),
-                                 title=task)
+            viz.save_rollout_gif(
+                frames, ctrl.body, robot_cells, other_cells, t_polys, run.file("best", f"{task}.gif"), title=task
+            )
             exact_ret = ret if physics == "exact" else rollout_frames(task, ctrl, physics="exact")[-1]
             rescore = {"episode": ret, "episode_exact": exact_ret}
         n = np.arange(1, len(fitness) + 1)
         curves_best[task] = (n, metrics.best_so_far(fitness))
         curves_cfta[task] = (n, metrics.cfta(fitness))
         kdes[task] = metrics.fitness_kde(fitness)
-        summary.append({"task": task, "evaluations": len(fitness), "best": float(fitness[best_i]),
-                        "mean": float(np.mean(fitness)), "best_body": best_body.tolist(), "physics": physics,
-                        **rescore})
+        summary.append(
+            {
+                "task": task,
+                "evaluations": len(fitness),
+                "best": float(fitness[best_i]),
+                "mean": float(np.mean(fitness)),
+                "best_body": best_body.tolist(),
+                "physics": physics,
+                **rescore,
+            }
+        )
     viz.plot_curves(curves_best, run.file("plots", "best_fitness.png"), "best fitness", title=config.algo)
     viz.plot_curves(curves_cfta, run.file("plots", "cfta.png"), "CFTA (mean fitness so far)", title=config.algo)
     viz.plot_curves(kdes, run.file("plots", "kde.png"), "density", xlabel="fitness", title=config.algo)
@@ -289,14 +334,20 @@ def write_artefacts(run: RunDir, config, rows: list[dict]) -> list[dict]:
 def print_summary(summary: list[dict], seconds: float) -> None:
     """The run's table: per task its best and mean fitness (in the run's physics) and the best saved
     controller's deterministic episode return in that physics and re-scored in exact."""
-    print("\n| task | physics | evaluations | best fitness | mean fitness (CFTA) | best's episode | same in exact "
-          "| best body |", file=sys.stderr)
+    print(
+        "\n| task | physics | evaluations | best fitness | mean fitness (CFTA) | best's episode | same in exact "
+        "| best body |",
+        file=sys.stderr,
+    )
     print("| --- | --- | --- | --- | --- | --- | --- | --- |", file=sys.stderr)
     fmt = lambda v: "-" if v is None else f"{v:.4f}"  # noqa: E731
     for s in summary:
         body = "/".join("".join(str(v) for v in row) for row in s["best_body"])
-        print(f"| {s['task']} | {s.get('physics', 'exact')} | {s['evaluations']} | {s['best']:.4f} | {s['mean']:.4f} "
-              f"| {fmt(s.get('episode'))} | {fmt(s.get('episode_exact'))} | {body} |", file=sys.stderr)
+        print(
+            f"| {s['task']} | {s.get('physics', 'exact')} | {s['evaluations']} | {s['best']:.4f} | {s['mean']:.4f} "
+            f"| {fmt(s.get('episode'))} | {fmt(s.get('episode_exact'))} | {body} |",
+            file=sys.stderr,
+        )
     print(f"({seconds:.0f} s)", file=sys.stderr)
 
 
@@ -324,11 +375,16 @@ class Run:
             if isinstance(saved.get("config", {}).get("ppo"), dict):  # written before PPOConfig.physics: exact
                 saved["config"]["ppo"].setdefault("physics", _saved_physics(saved))
             if saved != self.record:
-                diff = sorted(k for k in set(saved.get("config", {})) | set(self.record["config"])
-                              if saved.get("config", {}).get(k) != self.record["config"].get(k))
+                diff = sorted(
+                    k
+                    for k in set(saved.get("config", {})) | set(self.record["config"])
+                    if saved.get("config", {}).get(k) != self.record["config"].get(k)
+                )
                 extra = [k for k in ("format", "preset", "seed") if saved.get(k) != self.record.get(k)]
-                raise RunError(f"--resume: {out} was started with different settings ({', '.join(extra + diff)}); "
-                               "pass the same flags, or choose another --out")
+                raise RunError(
+                    f"--resume: {out} was started with different settings ({', '.join(extra + diff)}); "
+                    "pass the same flags, or choose another --out"
+                )
             template = self.algo.init(jax.random.PRNGKey(seed))
             ckpt = os.path.isdir(run.ckpt) and os.listdir(run.ckpt)
             self.state = run.load_state(template) if ckpt else template
@@ -359,31 +415,55 @@ class Run:
             fallback = int(rep.get("from_random", 0))  # filled by EvoGym's random sampler: the proposal fell short
             for body, fit in zip(rep["bodies"], rep["fitness"]):
                 failed = not np.isfinite(fit)
-                self.rows.append({"task": task, "generation": gen, "body": np.asarray(body).tolist(),
-                                  "fitness": None if failed else float(fit), "failed": failed, "seconds": per_body,
-                                  "fallback": fallback})
+                self.rows.append(
+                    {
+                        "task": task,
+                        "generation": gen,
+                        "body": np.asarray(body).tolist(),
+                        "fitness": None if failed else float(fit),
+                        "failed": failed,
+                        "seconds": per_body,
+                        "fallback": fallback,
+                    }
+                )
             new = [float(f) for f in rep["fitness"] if np.isfinite(f)]
-            if self.write and rep.get("best_controller") is not None and new and (
-                    not previous or max(new) > max(previous)):
+            if (
+                self.write
+                and rep.get("best_controller") is not None
+                and new
+                and (not previous or max(new) > max(previous))
+            ):
                 save_controller(run.file("best", f"{task}.npz"), rep["best_controller"])
             n_failed = len(rep["fitness"]) - len(new)
             if n_failed:
-                print(f"{self.algo.config.algo} {task} generation {gen}: {n_failed} trainings failed (a non-finite "
-                      "loss, parameter or return); they rank below every real evaluation", file=sys.stderr)
+                print(
+                    f"{self.algo.config.algo} {task} generation {gen}: {n_failed} trainings failed (a non-finite "
+                    "loss, parameter or return); they rank below every real evaluation",
+                    file=sys.stderr,
+                )
             if rep.get("contact_overflow"):
-                print(f"warning: {self.algo.config.algo} {task} generation {gen}: {rep['contact_overflow']} bodies "
-                      "overflowed a contact buffer during training", file=sys.stderr)
+                print(
+                    f"warning: {self.algo.config.algo} {task} generation {gen}: {rep['contact_overflow']} bodies "
+                    "overflowed a contact buffer during training",
+                    file=sys.stderr,
+                )
         if self.write:
             run.write_evaluations(self.rows)
             write_pool(run, state, self.config.tasks)
         run.save_state(state)
         self.state = state
-        best = {t: max(real_fitness(r for r in self.rows if r["task"] == t), default=float("nan"))
-                for t in self.config.tasks}
-        model = f"; model {report['model_updates']} updates, loss {report['model_loss']:.1f}" \
-            if "model_updates" in report else ""
-        return f"{self.config.algo} generation {gen}: best " + ", ".join(f"{t} {v:.3f}" for t, v in best.items()) \
-            + model
+        best = {
+            t: max(real_fitness(r for r in self.rows if r["task"] == t), default=float("nan"))
+            for t in self.config.tasks
+        }
+        model = (
+            f"; model {report['model_updates']} updates, loss {report['model_loss']:.1f}"
+            if "model_updates" in report
+            else ""
+        )
+        return (
+            f"{self.config.algo} generation {gen}: best " + ", ".join(f"{t} {v:.3f}" for t, v in best.items()) + model
+        )
 
     def finish(self) -> list[dict]:
         return write_artefacts(self.dir, self.config, self.rows)

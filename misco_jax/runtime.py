@@ -7,6 +7,7 @@ devices, and XLA-CPU's YNNPACK fusions (off: on the simulator's and PPO's small 
 were slower than XLA's own kernels, about +15 % sim and +39 % population PPO on the 2-core CPU; see
 DEVELOPERS.md, "Simulator speed on XLA-CPU"). Float64 is not one of them: the code that needs it enables
 it itself (`misco_jax.sim.numerics.with_x64`); `x64=True` is for the command lines' own host code."""
+
 from __future__ import annotations
 
 import os
@@ -16,6 +17,7 @@ YNN_FLAG = "--xla_cpu_experimental_ynn_fusion_type="
 
 def _jaxlib_at_least(major: int, minor: int) -> bool:
     from importlib import metadata
+
     try:
         parts = metadata.version("jaxlib").split(".")[:2]
         return (int(parts[0]), int(parts[1])) >= (major, minor)
@@ -38,8 +40,14 @@ def _add_xla_flag(name: str, flag: str) -> None:
         os.environ["XLA_FLAGS"] = (flags + " " + flag).strip()
 
 
-def configure(*, compilation_cache: str | None = None, min_compile_secs: float = 0.0,
-              host_devices: int | None = None, ynn_fusions: bool = False, x64: bool | None = None) -> None:
+def configure(
+    *,
+    compilation_cache: str | None = None,
+    min_compile_secs: float = 0.0,
+    host_devices: int | None = None,
+    ynn_fusions: bool = False,
+    x64: bool | None = None,
+) -> None:
     """Set this process's JAX options; call it before JAX computes anything (XLA reads its flags once).
 
     compilation_cache: a folder for JAX's persistent compilation cache, which stores the programs that
@@ -55,15 +63,18 @@ def configure(*, compilation_cache: str | None = None, min_compile_secs: float =
     if host_devices is not None:
         if int(host_devices) < 1:
             raise ValueError(f"host_devices must be >= 1, got {host_devices}")
-        _add_xla_flag("xla_force_host_platform_device_count",
-                      f"--xla_force_host_platform_device_count={int(host_devices)}")
+        _add_xla_flag(
+            "xla_force_host_platform_device_count", f"--xla_force_host_platform_device_count={int(host_devices)}"
+        )
     if not ynn_fusions and _jaxlib_at_least(0, 10):
         _add_xla_flag("xla_cpu_experimental_ynn_fusion_type", YNN_FLAG)
     if x64 is not None:
         import jax
+
         jax.config.update("jax_enable_x64", bool(x64))
     if compilation_cache is not None:
         import jax
+
         jax.config.update("jax_compilation_cache_dir", compilation_cache)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_secs))
 

@@ -2,6 +2,7 @@
 the devices of a 1-D mesh whose axis is 'bodies', each device running the same program on its slice
 with `jax.shard_map` and no exchange between devices. The same code serves XLA's host devices on a CPU
 (one process using every core), several GPUs, and several hosts under `jax.distributed`."""
+
 from __future__ import annotations
 
 import jax
@@ -29,12 +30,14 @@ def to_host(x) -> np.ndarray:
     """A (possibly multi-process) array as one numpy array on every process."""
     if isinstance(x, jax.Array) and not x.is_fully_addressable:
         from jax.experimental import multihost_utils
+
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return np.asarray(x)
 
 
 def _specs(axes):
     """0 -> split along the leading axis, None -> whole on every device, for a prefix pytree of axes."""
+
     def spec(a):
         if a not in (0, None):
             raise ValueError(f"batch axes must be 0 or None, got {a!r}")
@@ -56,8 +59,10 @@ def shard_batch(tree, axes=0, devices=None):
     def place(spec, subtree):
         def put(x):
             if spec != PartitionSpec() and (np.ndim(x) == 0 or np.shape(x)[0] % size):
-                raise ValueError(f"shard_batch: a batch of {np.shape(x)[:1] or 'a scalar'} does not split evenly "
-                                 f"over {size} devices; use a batch that is a multiple of {size}")
+                raise ValueError(
+                    f"shard_batch: a batch of {np.shape(x)[:1] or 'a scalar'} does not split evenly "
+                    f"over {size} devices; use a batch that is a multiple of {size}"
+                )
             return jax.device_put(x, NamedSharding(mesh, spec))
 
         return jax.tree.map(put, subtree)
@@ -80,5 +85,6 @@ def split_over_devices(fn, in_axes, devices=None, out_axes=0):
     `jax.lax.axis_index('bodies')` inside `fn` for the device's index. The batch must split evenly."""
     mesh = body_mesh(jax.local_devices() if devices is None else devices)
     # the simulator's scans start from unbatched flags, which shard_map's replication check rejects
-    return jax.shard_map(fn, mesh=mesh, in_specs=tuple(_specs(a) for a in in_axes), out_specs=_specs(out_axes),
-                         check_vma=False)
+    return jax.shard_map(
+        fn, mesh=mesh, in_specs=tuple(_specs(a) for a in in_axes), out_specs=_specs(out_axes), check_vma=False
+    )

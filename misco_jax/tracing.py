@@ -1,6 +1,7 @@
 """`jit` with an optional bound on how often the function may be traced, for tests of "a new body, seed or
 hyperparameter is data and does not recompile" (chex.assert_max_traces). The library's own programs pass
 max_traces=None: nothing is checked, and nothing is counted."""
+
 from __future__ import annotations
 
 import jax
@@ -14,5 +15,6 @@ def jit(fn, max_traces: int | None = None, **jit_kwargs):
     `chex.clear_trace_counter()` first)."""
     if max_traces is not None:
         import chex  # a test-time dependency of the check only
+
         fn = chex.assert_max_traces(fn, n=max_traces)
     return jax.jit(fn, **jit_kwargs)

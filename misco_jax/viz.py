@@ -1,8 +1,8 @@
 """Pictures for run directories: body images and fitness plots (matplotlib), controller animations (Pillow)."""
+
 from __future__ import annotations
 
 import io
-import os
 
 import numpy as np
 
@@ -15,8 +15,10 @@ TERRAIN_COLOUR = "#5a4a3a"
 
 def _pyplot():
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
     return plt
 
 
@@ -30,6 +32,7 @@ def save_body_png(body, path, title: str | None = None) -> None:
     """The material grid as coloured squares, row 0 on top."""
     plt = _pyplot()
     from matplotlib.colors import ListedColormap
+
     grid = np.asarray(body)
     fig, ax = plt.subplots(figsize=(2.4, 2.6 if title else 2.4))
     ax.imshow(grid, cmap=ListedColormap(MATERIAL_COLOURS), vmin=-0.5, vmax=4.5)
@@ -49,9 +52,17 @@ def robot_cell_materials(body) -> np.ndarray:
     return grid[grid != 0]
 
 
-def save_rollout_gif(frames: np.ndarray, body, robot_cells: np.ndarray, other_cells: np.ndarray,
-                     terrain_polys: np.ndarray, path, fps: int = 20, title: str | None = None,
-                     pixels_per_unit: float = 100.0) -> None:
+def save_rollout_gif(
+    frames: np.ndarray,
+    body,
+    robot_cells: np.ndarray,
+    other_cells: np.ndarray,
+    terrain_polys: np.ndarray,
+    path,
+    fps: int = 20,
+    title: str | None = None,
+    pixels_per_unit: float = 100.0,
+) -> None:
     """Animate point positions, drawn straight with Pillow (matplotlib's animation writer takes ~10 s for
     one episode; this takes well under one).
 
@@ -64,7 +75,7 @@ def save_rollout_gif(frames: np.ndarray, body, robot_cells: np.ndarray, other_ce
     palette = ["#ffffff", "#000000", "#333333", TERRAIN_COLOUR, "#8c6d31", *MATERIAL_COLOURS]
     white, black, outline, terrain, box = range(5)
     colours = [5 + int(m) for m in robot_cell_materials(body)]
-    flat = [int(c[i:i + 2], 16) for c in palette for i in (1, 3, 5)]
+    flat = [int(c[i : i + 2], 16) for c in palette for i in (1, 3, 5)]
     half_w, below, above = 1.6, 0.6, 1.0
     width, height = int(2 * half_w * pixels_per_unit), int((below + above) * pixels_per_unit)
     top = 14 if title else 0
@@ -88,7 +99,7 @@ def save_rollout_gif(frames: np.ndarray, body, robot_cells: np.ndarray, other_ce
                 draw.polygon(to_pixels(poly), fill=terrain)
         for poly, colour in zip(robot, colours):
             draw.polygon(to_pixels(poly), fill=colour, outline=outline)
-        for poly in (pos[other_cells] if len(other_cells) else ()):
+        for poly in pos[other_cells] if len(other_cells) else ():
             draw.polygon(to_pixels(poly), fill=box, outline=outline)
         if title:
             draw.rectangle([0, 0, width, top - 1], fill=white)
@@ -120,8 +131,16 @@ def plot_curves(curves: dict, path, ylabel: str, xlabel: str = "evaluations", ti
     plt.close(fig)
 
 
-def plot_band_curves(curves: dict, path, ylabel: str, xlabel: str = "evaluations", title: str | None = None,
-                     band: str = "minmax", colours: dict | None = None, integer_x: bool = False) -> None:
+def plot_band_curves(
+    curves: dict,
+    path,
+    ylabel: str,
+    xlabel: str = "evaluations",
+    title: str | None = None,
+    band: str = "minmax",
+    colours: dict | None = None,
+    integer_x: bool = False,
+) -> None:
     """curves: label -> (x, y) with y (N,) or (R, N) runs; the mean line, and with R > 1 a band over runs.
 
     band "minmax" shades min..max over runs, "std" mean +- the sample standard deviation (ddof 1), "none"
@@ -145,6 +164,7 @@ def plot_band_curves(curves: dict, path, ylabel: str, xlabel: str = "evaluations
             ax.fill_between(x, m - s, m + s, color=colour, alpha=0.18, linewidth=0)
     if integer_x:
         from matplotlib.ticker import MaxNLocator
+
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)

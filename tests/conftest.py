@@ -1,4 +1,5 @@
 """Test configuration: a persistent compilation cache so each program compiles once across runs."""
+
 import os
 
 import pytest
@@ -15,14 +16,24 @@ misco_jax.configure(compilation_cache=_CACHE, x64=True)
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
 # the tasks recorded in tests/data/parity (EvoGym's first nine); the others are in tests/data/parity_suite
-FIRST_NINE = ("Walker-v0", "Climber-v0", "DownStepper-v0", "Carrier-v0", "Pusher-v0", "Catcher-v0",
-              "PlatformJumper-v0", "Flipper-v0", "Jumper-v0")
+FIRST_NINE = (
+    "Walker-v0",
+    "Climber-v0",
+    "DownStepper-v0",
+    "Carrier-v0",
+    "Pusher-v0",
+    "Catcher-v0",
+    "PlatformJumper-v0",
+    "Flipper-v0",
+    "Jumper-v0",
+)
 
 
 @pytest.fixture(autouse=True)
 def _suite_x64():
     """Every test starts with the suite's setting (x64 on), whatever the test before it set."""
     import jax
+
     jax.config.update("jax_enable_x64", True)
     yield
 
@@ -31,6 +42,7 @@ def _suite_x64():
 def x64_off():
     """JAX's default configuration, as a user has it: x64 off for this test."""
     import jax
+
     jax.config.update("jax_enable_x64", False)
     yield
     jax.config.update("jax_enable_x64", True)

@@ -1,4 +1,5 @@
 """The BO baseline: GP maths against numpy, EI's closed form, batch selection, the -10 quirk, budget, recompiles."""
+
 import dataclasses
 import math
 
@@ -21,18 +22,18 @@ def fake_evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):
     return Evaluation(fitness, np.zeros(len(bodies), bool), lambda i: None)
 
 
-def _matern_np(a, b, v, l):
-    r = np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)) / l
-    return v * (1 + math.sqrt(5) * r + 5 / 3 * r ** 2) * np.exp(-math.sqrt(5) * r)
+def _matern_np(a, b, v, ell):
+    r = np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)) / ell
+    return v * (1 + math.sqrt(5) * r + 5 / 3 * r**2) * np.exp(-math.sqrt(5) * r)
 
 
 def test_gp_posterior_and_evidence_match_numpy_with_padding():
     x = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0]])
     y = np.array([0.5, -1.0, 2.0])
-    v, l, noise = 1.7, 0.8, 0.05
+    v, ell, noise = 1.7, 0.8, 0.05
     xs = np.array([[0.5, 0.5], [1.0, 0.0]])
-    k = _matern_np(x, x, v, l) + noise * np.eye(3)
-    ks = _matern_np(xs, x, v, l)
+    k = _matern_np(x, x, v, ell) + noise * np.eye(3)
+    ks = _matern_np(xs, x, v, ell)
     mean = ks @ np.linalg.solve(k, y)
     var = v - np.einsum("ij,ji->i", ks, np.linalg.solve(k, ks.T)) + noise
     lml = -0.5 * y @ np.linalg.solve(k, y) - 0.5 * np.linalg.slogdet(k)[1] - 1.5 * math.log(2 * math.pi)
@@ -40,8 +41,8 @@ def test_gp_posterior_and_evidence_match_numpy_with_padding():
     xp = np.concatenate([x, [[9.0, 9.0], [0.1, 0.1]]])
     yp = np.concatenate([y, [100.0, -100.0]])
     mask = np.array([True, True, True, False, False])
-    theta = gp.make_theta(v, l, noise)
-    np.testing.assert_allclose(np.asarray(gp.hyperparameters(theta)), [v, l, noise], rtol=1e-12)
+    theta = gp.make_theta(v, ell, noise)
+    np.testing.assert_allclose(np.asarray(gp.hyperparameters(theta)), [v, ell, noise], rtol=1e-12)
     post = gp.posterior(theta, xp, yp, mask)
     m, s2 = gp.predict(post, xs)
     np.testing.assert_allclose(m, mean, rtol=1e-10)
@@ -49,7 +50,7 @@ def test_gp_posterior_and_evidence_match_numpy_with_padding():
     _, s2_latent = gp.predict(post, xs, include_noise=False)
     np.testing.assert_allclose(s2_latent, np.maximum(var - noise, 1e-10), rtol=1e-8, atol=1e-12)
     assert float(gp.log_marginal_likelihood(theta, xp, yp, mask)) == pytest.approx(lml, rel=1e-10)
-    fmin = (_matern_np(x, x, v, l) @ np.linalg.solve(k, y)).min()
+    fmin = (_matern_np(x, x, v, ell) @ np.linalg.solve(k, y)).min()
     assert float(gp.train_mean_min(post)) == pytest.approx(fmin, rel=1e-10)
     ys, mu, sd = gp.standardize(yp, mask)
     np.testing.assert_allclose(np.asarray(ys), np.concatenate([(y - y.mean()) / y.std(), [0, 0]]), rtol=1e-12)
@@ -61,8 +62,8 @@ def test_gp_posterior_and_evidence_match_numpy_with_padding():
 
 def test_initial_theta_is_gpyopts():
     y, mask = jnp.array([1.0, 2.0, 4.0, 0.0]), jnp.array([True, True, True, False])
-    v, l, noise = gp.hyperparameters(gp.initial_theta(y, mask))
-    assert (float(v), float(l)) == pytest.approx((1.0, 1.0))
+    v, ell, noise = gp.hyperparameters(gp.initial_theta(y, mask))
+    assert (float(v), float(ell)) == pytest.approx((1.0, 1.0))
     assert float(noise) == pytest.approx(0.01 * np.var([1.0, 2.0, 4.0]))
 
 
@@ -82,8 +83,13 @@ def test_expected_improvement_closed_form():
 
 def test_valid_mask_and_uniform_sampler():
     rng = np.random.default_rng(0)
-    bodies = np.concatenate([rng.integers(0, 5, (500, 5, 5)), rng.choice(5, (500, 5, 5), p=[.7, .1, .1, .05, .05]),
-                             np.zeros((1, 5, 5), np.int64)])
+    bodies = np.concatenate(
+        [
+            rng.integers(0, 5, (500, 5, 5)),
+            rng.choice(5, (500, 5, 5), p=[0.7, 0.1, 0.1, 0.05, 0.05]),
+            np.zeros((1, 5, 5), np.int64),
+        ]
+    )
     np.testing.assert_array_equal(valid_mask(bodies), [is_valid(b) for b in bodies])
     first = bo.sample_uniform_valid(rng, 300)
     more = bo.sample_uniform_valid(rng, 300, body_codes(first))
@@ -150,8 +156,10 @@ def test_budget_validity_uniqueness_and_no_retrace(run):
 def test_bo_beats_random_search_on_actuator_count(run):
     config, _, state, _ = run
     fitness = np.sort(np.asarray(state.pool.fitness[0]))[::-1]
-    random = [np.sort(np.isin(bo.sample_uniform_valid(np.random.default_rng(s), config.budget), (3, 4))
-                      .sum((1, 2)))[::-1] for s in range(5)]
+    random = [
+        np.sort(np.isin(bo.sample_uniform_valid(np.random.default_rng(s), config.budget), (3, 4)).sum((1, 2)))[::-1]
+        for s in range(5)
+    ]
     assert fitness[0] > max(r[0] for r in random)
     assert fitness[:5].mean() > max(r[:5].mean() for r in random)
 

@@ -1,4 +1,7 @@
-"""Body and world compilation: EvoGym's point/edge counts, placement and validation (model §1, §10.1)."""
+"""Body and world compilation: EvoGym's point/edge counts, placement and validation
+(docs/evogym.md, from "Objects and connections" to "Object order", and "Reference counts and golden
+numbers")."""
+
 import numpy as np
 import pytest
 
@@ -31,12 +34,17 @@ def test_diagonal_only_contact_duplicates_points():
     assert len(coincident) == 2
 
 
-# model §10.1: terrain points / edges / surface cells, and totals with a full 5x5 robot
+# docs/evogym.md#reference-counts-and-golden-numbers: terrain points / edges / surface cells, and totals
+# with a full 5x5 robot
 TERRAIN = {
-    "Walker-v0": (202, 501, 100, 238, 611), "Climber-v0": (380, 950, 190, 416, 1060),
-    "DownStepper-v0": (170, 421, 84, 206, 531), "Carrier-v0": (202, 501, 100, 250, 640),
-    "Pusher-v0": (202, 501, 100, 250, 640), "Catcher-v0": (226, 553, 110, 274, 692),
-    "PlatformJumper-v0": (174, 407, 80, 210, 517), "Flipper-v0": (142, 351, 70, 178, 461),
+    "Walker-v0": (202, 501, 100, 238, 611),
+    "Climber-v0": (380, 950, 190, 416, 1060),
+    "DownStepper-v0": (170, 421, 84, 206, 531),
+    "Carrier-v0": (202, 501, 100, 250, 640),
+    "Pusher-v0": (202, 501, 100, 250, 640),
+    "Catcher-v0": (226, 553, 110, 274, 692),
+    "PlatformJumper-v0": (174, 407, 80, 210, 517),
+    "Flipper-v0": (142, 351, 70, 178, 461),
     "Jumper-v0": (150, 371, 74, 186, 481),
 }
 
@@ -81,17 +89,20 @@ def test_sample_robot_is_valid_and_reproducible():
         assert compile_object(b).n_points <= max_points(5, 5)
 
 
-@pytest.mark.parametrize("body, message", [
-    (np.ones(5), "2-D"),
-    (np.ones((6, 5)), "larger than the capacity"),
-    (np.full((2, 2), 3.5), "whole numbers"),
-    (np.array([[3, 7]]), "0..4"),
-    (np.array([[3, -1]]), "0..4"),
-    (np.array([[3, 0, 3]]), "not connected"),
-    (np.array([[1, 2]]), "no actuator"),
-    (np.zeros((2, 2)), "not connected"),
-    ([[3, 3], [3]], "2-D array"),
-])
+@pytest.mark.parametrize(
+    "body, message",
+    [
+        (np.ones(5), "2-D"),
+        (np.ones((6, 5)), "larger than the capacity"),
+        (np.full((2, 2), 3.5), "whole numbers"),
+        (np.array([[3, 7]]), "0..4"),
+        (np.array([[3, -1]]), "0..4"),
+        (np.array([[3, 0, 3]]), "not connected"),
+        (np.array([[1, 2]]), "no actuator"),
+        (np.zeros((2, 2)), "not connected"),
+        ([[3, 3], [3]], "2-D array"),
+    ],
+)
 def test_bad_bodies_are_refused(body, message):
     env = misco_jax.make("Walker-v0")
     with pytest.raises(ValueError, match=message):
@@ -114,6 +125,7 @@ def test_larger_capacity_is_a_parameter():
 def test_surface_sides_run_clockwise_as_evogym_stores_them():
     """EvoGym's swap_edge orients every surface side clockwise; the spring sums' order follows it."""
     from misco_jax.sim.body import BL, BOTTOM, BR, LEFT, RIGHT, TL, TOP, TR, compile_object
+
     topo = compile_object(np.array([[3, 3]]))
     left, right = topo.cell_points
     ends = lambda cell, side: tuple(topo.edge_points[topo.cell_sides[cell, side]])  # noqa: E731

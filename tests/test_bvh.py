@@ -1,4 +1,5 @@
 """EvoGym's box trees (misco_jax.sim.bvh): the libstdc++ set order they depend on, and their shape."""
+
 import json
 import os
 
@@ -38,7 +39,7 @@ def _check_tree(topo, tree):
     depth, anc, bits = tree.paths(topo.n_cells)
     assert np.all(depth[surface] >= 0) and np.all(depth[~topo.cell_surface] == -1)
     # the path bits of two leaves differ: the walk meets each leaf pair once
-    keys = {tuple(bits[c, :depth[c]]) for c in surface}
+    keys = {tuple(bits[c, : depth[c]]) for c in surface}
     assert len(keys) == len(surface)
 
 

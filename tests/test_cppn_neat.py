@@ -1,4 +1,5 @@
 """CPPN-NEAT: the CPPN against hand computation, the constraint step, budget, improvement and exact resumption."""
+
 import random
 
 import jax
@@ -40,19 +41,28 @@ def test_cppn_matches_hand_computation():
     x_in, y_in, d_in = -1, -2, -3
     genome = make_genome(
         {0: (0.3, 1.0), 1: (-4.0, 2.0), 2: (-1.5, 1.0), 3: (0.45, 1.0), 4: (-1.0, 1.0), 5: (1.0, 1.0), 6: (0.2, 1.0)},
-        [((x_in, 1), 1.0, True),  # rigid = sigmoid(5 (2 x - 4)): response 2
-         ((d_in, 5), -1.0, True), ((5, 2), 2.0, True),  # soft through hidden node 5
-         ((y_in, 3), 1.0, False),  # horizontal's only connection is disabled: it outputs its raw bias
-         ((y_in, 4), 0.5, True), ((6, 4), 1.0, True)])  # node 6 has no inputs: it feeds its raw bias 0.2
+        [
+            ((x_in, 1), 1.0, True),  # rigid = sigmoid(5 (2 x - 4)): response 2
+            ((d_in, 5), -1.0, True),
+            ((5, 2), 2.0, True),  # soft through hidden node 5
+            ((y_in, 3), 1.0, False),  # horizontal's only connection is disabled: it outputs its raw bias
+            ((y_in, 4), 0.5, True),
+            ((6, 4), 1.0, True),
+        ],
+    )  # node 6 has no inputs: it feeds its raw bias 0.2
     rows, cols = np.meshgrid(np.arange(5.0), np.arange(5.0), indexing="ij")
     x, y = rows.reshape(-1), cols.reshape(-1)
     d = np.sqrt((x - 2) ** 2 + (y - 2) ** 2)
     hidden = sigmoid5(1.0 - d)
-    expected = np.stack([np.full(25, 0.3),  # no incoming connection: raw bias, not sigmoid(5 * 0.3)
-                         sigmoid5(2.0 * x - 4.0),
-                         sigmoid5(2.0 * hidden - 1.5),
-                         np.full(25, 0.45),
-                         sigmoid5(0.5 * y + 0.2 - 1.0)])
+    expected = np.stack(
+        [
+            np.full(25, 0.3),  # no incoming connection: raw bias, not sigmoid(5 * 0.3)
+            sigmoid5(2.0 * x - 4.0),
+            sigmoid5(2.0 * hidden - 1.5),
+            np.full(25, 0.45),
+            sigmoid5(0.5 * y + 0.2 - 1.0),
+        ]
+    )
     out = cppn_neat.cppn_outputs(genome, gc)
     assert out.dtype == np.float32 and out.shape == (5, 25)
     np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-7)
@@ -119,7 +129,8 @@ def test_spawn_adjustment_always_reaches_pop_size():
     ok = [10, 9, 8]
     repro = cppn_neat.Reproduction.__new__(cppn_neat.Reproduction)
     assert repro._adjust_spawn_exact(list(ok), 25, 2) == neat.DefaultReproduction._adjust_spawn_exact(
-        None, list(ok), 25, 2)  # neat's own rule wherever it works
+        None, list(ok), 25, 2
+    )  # neat's own rule wherever it works
     assert repro._adjust_spawn_exact(list(spawn), 25, 2) == fixed  # the fallback where it does not
 
 
@@ -131,7 +142,7 @@ def test_run_is_valid_unique_within_budget_and_improves():
     means = []
     while not algo.done(state):
         g = int(state.generation)
-        before = {body_hash(b) for b in np.asarray(state.pool.bodies[0, :int(state.pool.count[0])])}
+        before = {body_hash(b) for b in np.asarray(state.pool.bodies[0, : int(state.pool.count[0])])}
         [(state, report)] = run_generation([(algo, state)], fake_evaluate)
         rep = report["tasks"]["Walker-v0"]
         hashes = [body_hash(b) for b in rep["bodies"]]
@@ -174,6 +185,7 @@ def test_resume_reproduces_a_straight_run(tmp_path):
     assert not np.array_equal(bodies[0]["Walker-v0"], bodies[0]["Climber-v0"])
     # and through orbax, restoring into init(key) as the CLI does
     from misco_jax.runs import RunDir
+
     run_dir = RunDir(str(tmp_path))
     run_dir.save_state(state1)
     restored = run_dir.load_state(fresh.init(key))
@@ -184,8 +196,9 @@ def test_resume_reproduces_a_straight_run(tmp_path):
 
 
 def test_tiny_population_and_registry():
-    config = registry.make_config("cppn-neat", tasks=("Walker-v0",), pop_size=3, generations=4,
-                                  **cppn_neat.PRESET_OVERRIDES["tiny"])
+    config = registry.make_config(
+        "cppn-neat", tasks=("Walker-v0",), pop_size=3, generations=4, **cppn_neat.PRESET_OVERRIDES["tiny"]
+    )
     assert isinstance(config, cppn_neat.Config)
     algo = registry.make_algorithm(config)
     state = algo.init(jax.random.PRNGKey(1))
@@ -196,8 +209,12 @@ def test_tiny_population_and_registry():
 
 
 def test_config_validation_and_capacity():
-    for field, bad in (("max_new_genomes", 0), ("state_bytes", -1), ("compatibility_threshold", 0.0),
-                       ("min_species_size", 1.5)):
+    for field, bad in (
+        ("max_new_genomes", 0),
+        ("state_bytes", -1),
+        ("compatibility_threshold", 0.0),
+        ("min_species_size", 1.5),
+    ):
         with pytest.raises(ValueError, match=field):
             cppn_neat.Config(**{field: bad})
     with pytest.raises(ValueError, match="state_bytes"):
@@ -207,26 +224,30 @@ def test_config_validation_and_capacity():
 def test_state_is_json_data_and_another_format_is_refused():
     import json
     import pickle  # only to make a foreign checkpoint: the library never uses it
+
     config = cppn_neat.Config(tasks=("Walker-v0",), pop_size=6, generations=3)
     algo = cppn_neat.Algorithm(config)
     state = algo.init(jax.random.PRNGKey(2))
     [(state, _)] = run_generation([(algo, state)], fake_evaluate)
-    raw = np.asarray(state.neat[0, :int(state.neat_len[0])], np.uint8).tobytes()
+    raw = np.asarray(state.neat[0, : int(state.neat_len[0])], np.uint8).tobytes()
     data = json.loads(raw)  # plain JSON: genomes, species, indexers, innovations
     assert data["format"] == cppn_neat.STATE_FORMAT and len(data["population"]) == 6
     neat_cfg = cppn_neat.neat_config(config)
     again = cppn_neat.encode_run(cppn_neat.decode_run(data, neat_cfg), neat_cfg.genome_config)
     assert again == data  # decode then encode gives the same data
-    for blob, message in [(json.dumps({**data, "format": 99}).encode(), "format 99"),
-                          (pickle.dumps({"population": {}}), "not JSON")]:
+    for blob, message in [
+        (json.dumps({**data, "format": 99}).encode(), "format 99"),
+        (pickle.dumps({"population": {}}), "not JSON"),
+    ]:
         buf = np.zeros(config.state_bytes, np.uint8)
-        buf[:len(blob)] = np.frombuffer(blob, np.uint8)
+        buf[: len(blob)] = np.frombuffer(blob, np.uint8)
         with pytest.raises(ValueError, match=message):
             cppn_neat._unpack(buf, len(blob), neat_cfg)
 
 
 def test_no_library_module_uses_pickle():
     import pathlib
+
     root = pathlib.Path(__file__).resolve().parent.parent
     for path in list((root / "misco_jax").rglob("*.py")) + list((root / "experiments").rglob("*.py")):
         text = path.read_text()

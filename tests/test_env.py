@@ -1,4 +1,5 @@
 """The functional env API: vmap over bodies, no recompiles, masks, auto-reset, bad actions."""
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -25,6 +26,7 @@ def bodies():
 
 def _rollout_fn(env, steps, seed=0):
     """An open-loop rollout with fixed pseudo-random actions: params -> (final positions, return)."""
+
     def run(params):
         key = jax.random.PRNGKey(seed)
         obs, state = env.reset(key, params)
@@ -37,6 +39,7 @@ def _rollout_fn(env, steps, seed=0):
 
         (state, total), _ = jax.lax.scan(one, (state, 0.0), jax.random.split(key, steps))
         return state.sim.pos, total
+
     return run
 
 
@@ -75,8 +78,12 @@ def test_contact_chunks_change_speed_not_results(bodies):
     for got, ref in zip(_rollout(other, other.make_batch_params(bodies[:8]), 10, batched=True), want):
         np.testing.assert_array_equal(got, ref)
     axes = env.batch_axes()
-    grouped = jax.tree.map(lambda ax, sub: sub if ax is None else jax.tree.map(
-        lambda x: x.reshape((2, 4) + x.shape[1:]), sub), axes, params, is_leaf=lambda x: x is None)
+    grouped = jax.tree.map(
+        lambda ax, sub: sub if ax is None else jax.tree.map(lambda x: x.reshape((2, 4) + x.shape[1:]), sub),
+        axes,
+        params,
+        is_leaf=lambda x: x is None,
+    )
     nested = jax.jit(jax.vmap(jax.vmap(_rollout_fn(env, 10), in_axes=(axes,)), in_axes=(axes,)))
     for got, ref in zip(nested(grouped), want):
         np.testing.assert_array_equal(np.asarray(got).reshape(ref.shape), ref)
@@ -154,6 +161,12 @@ def test_wrong_action_length_is_refused(env, bodies):
         env.pad_action(np.ones(n + 1), params)
     with pytest.raises(ValueError, match="shape"):
         misco_jax.replay(TASK, bodies[0], np.ones((3, n + 2)))
+    # step and step_no_reset name action_size, eagerly and under jit/vmap (the shape is static)
+    _, state = env.reset(jax.random.PRNGKey(0), params)
+    with pytest.raises(ValueError, match=f"action_size.*{env.action_size}"):
+        env.step(jax.random.PRNGKey(1), state, np.ones(n), params)
+    with pytest.raises(ValueError, match="action_size"):
+        jax.jit(env.step_no_reset)(state, np.ones((2, env.action_size)), params)
 
 
 def test_auto_reset_keeps_terminated_and_truncated_apart():
@@ -162,11 +175,12 @@ def test_auto_reset_keeps_terminated_and_truncated_apart():
     obs0, state = env.reset(jax.random.PRNGKey(0), params)
     state = state.replace(step=jnp.int32(env.max_steps - 1))
     obs, new, reward, terminated, truncated, info = jax.jit(env.step)(
-        jax.random.PRNGKey(1), state, jnp.ones(env.action_size), params)
+        jax.random.PRNGKey(1), state, jnp.ones(env.action_size), params
+    )
     assert bool(truncated) and not bool(terminated)
     assert int(new.step) == 0
     np.testing.assert_array_equal(obs, obs0)  # a fresh episode's first observation
-    assert not np.array_equal(np.asarray(info["final_obs"]), np.asarray(obs0))
+    assert not np.array_equal(np.asarray(info["final_observation"]), np.asarray(obs0))
 
 
 def test_unknown_task_and_bad_precision_are_refused():

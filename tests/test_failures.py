@@ -1,5 +1,6 @@
 """A failed training (non-finite loss, parameter or return) ranks below every real evaluation, is logged
 as fitness null / failed true, is left out of the metrics and is counted in the report."""
+
 import json
 
 import jax
@@ -35,8 +36,17 @@ def test_selection_never_picks_a_failure_while_a_real_one_exists():
     assert real_entries(fitness, count).tolist() == [True, False, True, True, False, True, False, False]
     assert rank_order(np.asarray(fitness[:count])).tolist() == [3, 5, 0, 2, 1, 4]  # failures last
     for elites in (True, False):
-        idx, mask = ab_select(jax.random.PRNGKey(0), fitness, count, max_batch=4, max_elites=2, elites=elites,
-                              tau=1.5, paper_alpha=False, slots=4)
+        idx, mask = ab_select(
+            jax.random.PRNGKey(0),
+            fitness,
+            count,
+            max_batch=4,
+            max_elites=2,
+            elites=elites,
+            tau=1.5,
+            paper_alpha=False,
+            slots=4,
+        )
         picked = np.asarray(idx)[np.asarray(mask)]
         assert len(picked) == 2 and not set(picked.tolist()) & {1, 4}, picked  # n = 4 real // 2
     elite, n_real = elite_indices(fitness, count, 6)
@@ -49,6 +59,7 @@ def test_selection_never_picks_a_failure_while_a_real_one_exists():
 @pytest.mark.parametrize("algo", ["ga", "bo", "cppn-neat", "misco-b-no-vae"])
 def test_an_injected_failure_ranks_last_is_logged_and_counted(tmp_path, algo):
     from experiments.report import make_report
+
     poisoned = {}
 
     def evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):
@@ -65,7 +76,7 @@ def test_an_injected_failure_ranks_last_is_logged_and_counted(tmp_path, algo):
         [(state, report)] = run_generation([(run.algo, run.state)], evaluate)
         run.record_generation(state, report)
         if report["generation"] == 0 and algo == "ga":
-            survivors = np.asarray(state.survivors[0, :int(state.n_survivors[0])])
+            survivors = np.asarray(state.survivors[0, : int(state.n_survivors[0])])
             assert 0 not in survivors.tolist()  # the old code gave it fitness 0, above every real return
         if algo == "bo":
             assert np.isfinite(np.asarray(state.theta)).all()  # the GP was fitted on real values only
@@ -76,7 +87,7 @@ def test_an_injected_failure_ranks_last_is_logged_and_counted(tmp_path, algo):
     assert len(failed) == 1 and failed[0]["fitness"] is None and failed[0]["body"] == poisoned["body"]
     assert all(r["fitness"] < 0 for r in rows if not r["failed"])
     pool = np.load(out / "pool.npz")
-    assert np.isnan(pool["fitness"][0, 0]) and np.isfinite(pool["fitness"][0, 1:int(pool["count"][0])]).all()
+    assert np.isnan(pool["fitness"][0, 0]) and np.isfinite(pool["fitness"][0, 1 : int(pool["count"][0])]).all()
 
     rep = make_report([str(out)], str(tmp_path / "report"), log=open(tmp_path / "log", "w"))
     table = rep.tables["failures"]
@@ -90,6 +101,7 @@ def test_physics_is_recorded_and_old_runs_resume_in_exact(tmp_path):
     """A run records the physics its PPO trains in; a run directory from before the field existed
     (no ppo.physics in config.json) resumes in exact, and refuses to resume in fast."""
     from misco_jax.runs import RunError, recorded_physics
+
     out = str(tmp_path / "old")
     config = build_config("ga", "Walker-v0", "tiny", physics="exact")
     Run(out, config, "tiny", 0, resume=False)

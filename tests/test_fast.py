@@ -1,5 +1,6 @@
 """The fast physics against the exact one: one substep from the same states, short replays, the
 lattice's boundary, and the batching contract (vmap, nested vmap, batch size)."""
+
 import functools
 import os
 import sys
@@ -91,6 +92,7 @@ def test_batch_size_and_nested_vmap_keep_bits():
         def one(st, k):
             a = jax.random.uniform(k, (env.action_size,), minval=0.6, maxval=1.6, dtype=env.dtype)
             return env.step_no_reset(st, a, p)[1], None
+
         return jax.lax.scan(one, state, jax.random.split(jax.random.PRNGKey(1), 8))[0].sim.pos
 
     axes = env.batch_axes()

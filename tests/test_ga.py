@@ -1,4 +1,5 @@
 """The GA baseline: EvoGym's survivor schedule, mutation-only children, run-wide uniqueness and the budget."""
+
 import jax
 import numpy as np
 import pytest

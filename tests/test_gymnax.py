@@ -1,5 +1,6 @@
 """gymnax 1.0 compatibility: spaces, `info["final_observation"]`, gymnax's own wrappers around an Env,
 the five-value adapter, and training through it. gymnax is a dev dependency only."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -1,4 +1,5 @@
 """Importing misco_jax changes nothing in the user's process, and float64 code still gets float64."""
+
 import json
 import os
 import pathlib
@@ -21,8 +22,7 @@ def _modules():
 def _fresh(code: str) -> subprocess.CompletedProcess:
     """`code` in a fresh interpreter with JAX's defaults: no XLA_FLAGS, no JAX_* variables."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS" and not k.startswith("JAX_")}
-    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True,
-                          timeout=600)
+    return subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
 
 
 def test_importing_any_module_changes_no_setting_and_starts_no_backend():
@@ -65,7 +65,8 @@ obs, state = env.reset(jax.random.PRNGKey(0), params)
 step = jax.jit(env.step)
 obs, state, reward, *_ = step(jax.random.PRNGKey(1), state, np.ones(env.action_size), params)
 batch = env.make_batch_params([body, body])
-vobs, vstate = jax.jit(jax.vmap(env.reset, in_axes=(0, env.batch_axes())))(jax.random.split(jax.random.PRNGKey(0), 2), batch)
+keys = jax.random.split(jax.random.PRNGKey(0), 2)
+vobs, vstate = jax.jit(jax.vmap(env.reset, in_axes=(0, env.batch_axes())))(keys, batch)
 rms = update_rms(init_rms((3,)), np.ones((4, 3)))
 pool = add_to_pool(empty_pool(1, 4), 0, np.full((1, 5, 5), 3), np.array([0.1]), 0)
 theta = gp.make_theta(1.0, 2.0, 0.1)
@@ -78,9 +79,18 @@ print(json.dumps(dict(x64=bool(jax.config.jax_enable_x64), pos=str(state.sim.pos
     out = _fresh(code)
     assert out.returncode == 0, out.stderr[-3000:]
     got = json.loads(out.stdout.strip().splitlines()[-1])
-    assert got == {"x64": False, "pos": "float64", "obs": "float64", "reward": "float64", "vpos": "float64",
-                   "rms": "float64", "pool": "float64", "theta": "float64", "replay": "float64",
-                   "policy": "float32"}
+    assert got == {
+        "x64": False,
+        "pos": "float64",
+        "obs": "float64",
+        "reward": "float64",
+        "vpos": "float64",
+        "rms": "float64",
+        "pool": "float64",
+        "theta": "float64",
+        "replay": "float64",
+        "policy": "float32",
+    }
 
 
 def test_configure_sets_only_what_it_is_asked_for():
@@ -98,3 +108,46 @@ print(json.dumps(dict(first=first, second=os.environ["XLA_FLAGS"], x64=bool(jax.
     got = json.loads(out.stdout.strip().splitlines()[-1])
     assert "--xla_force_host_platform_device_count=3" in got["first"] and got["second"] == got["first"]
     assert got["x64"] is False and got["devices"] == 3
+
+
+def _import_graph() -> dict:
+    """{module: the misco_jax modules it imports}, from every import statement (function-level too)."""
+    import ast
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    mods = {}
+    for path in (root / "misco_jax").rglob("*.py"):
+        name = ".".join(path.relative_to(root).with_suffix("").parts)
+        mods[name.removesuffix(".__init__")] = path
+    graph = {}
+    for name, path in mods.items():
+        out = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                out |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.module:
+                out |= {node.module} | {f"{node.module}.{a.name}" for a in node.names}
+        graph[name] = {d for d in out if d in mods and d != name}
+    return graph
+
+
+def test_no_import_circle():
+    """Imports flow one way: no module reaches itself through the modules it imports, at module level
+    or inside functions (a lazy import hides a circle, it does not remove it)."""
+    graph = _import_graph()
+    assert "misco_jax.sim.physics" in graph["misco_jax.envs.env"]  # the graph is read at all
+    state, circles = {}, []
+
+    def visit(m, stack):
+        state[m] = "open"
+        for d in sorted(graph[m]):
+            if state.get(d) == "open":
+                circles.append(" -> ".join(stack[stack.index(d) :] + [d]))
+            elif d not in state:
+                visit(d, stack + [d])
+        state[m] = "done"
+
+    for m in sorted(graph):
+        if m not in state:
+            visit(m, [m])
+    assert not circles, circles

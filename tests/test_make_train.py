@@ -1,4 +1,5 @@
 """Population PPO as one pure function (`make_train`): jit, vmap over seeds, the host loop's results."""
+
 import os
 import subprocess
 import sys
@@ -69,8 +70,14 @@ print("OK")
 
 def _script(source, *args, env):
     """Runs PREAMBLE + source in a fresh interpreter; it must exit 0 and print OK last."""
-    proc = subprocess.run([sys.executable, "-X", "faulthandler", "-c", PREAMBLE + source, *map(str, args)],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    proc = subprocess.run(
+        [sys.executable, "-X", "faulthandler", "-c", PREAMBLE + source, *map(str, args)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert proc.returncode == 0 and proc.stdout.strip().endswith("OK"), proc.stdout[-2000:] + proc.stderr[-6000:]
 
 

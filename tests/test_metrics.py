@@ -1,4 +1,5 @@
 """Hand-computed checks of misco_jax.metrics (best fitness, CFTA, KDE, MDS, ACR) and its input validation."""
+
 import math
 
 import numpy as np
@@ -10,6 +11,7 @@ _trapz = getattr(np, "trapezoid", None) or np.trapz
 
 
 # ----------------------------------------------------------------------------------------- best fitness
+
 
 def test_best_so_far_1d_and_2d():
     np.testing.assert_array_equal(M.best_so_far([1.0, 3.0, 2.0, 5.0, 4.0]), [1, 3, 3, 5, 5])
@@ -44,6 +46,7 @@ def test_best_fitness_curve_rejects_bad_per():
 
 # ----------------------------------------------------------------------------------------- CFTA
 
+
 def test_cfta_hand_values():
     np.testing.assert_allclose(M.cfta([1, 3, 2]), [1.0, 2.0, 2.0])
     np.testing.assert_allclose(M.cfta([4, 0, -1, 1]), [4.0, 2.0, 1.0, 1.0])
@@ -51,6 +54,7 @@ def test_cfta_hand_values():
 
 
 # ----------------------------------------------------------------------------------------- KDE
+
 
 def test_kde_two_samples_hand_density():
     # samples {0, 2}: s = sqrt(2) (ddof 1), Scott factor 2^(-1/5), h = 2^(1/2 - 1/5) = 2^0.3 = 1.2311444133...
@@ -111,6 +115,7 @@ def test_kde_validation():
 
 # ----------------------------------------------------------------------------------------- MDS
 
+
 def _three_bodies():
     # A: all empty; B: voxel (0,0) rigid; C: voxel (0,0) soft and voxel (0,1) vertical actuator.
     a = np.zeros((5, 5), dtype=np.int32)
@@ -154,9 +159,9 @@ def test_mds_two_identical_and_two_opposite_bodies():
 
 def test_mds_is_na_with_fewer_than_two_high_performers():
     bodies = _three_bodies()
-    assert math.isnan(M.mds(bodies, [1.0, 2.0, 9.0], threshold=5.0))   # one above
-    assert math.isnan(M.mds(bodies, [1.0, 2.0, 3.0], threshold=5.0))   # none above
-    assert math.isnan(M.mds(bodies, [5.0, 5.0, 9.0], threshold=5.0))   # ties at the threshold do not count
+    assert math.isnan(M.mds(bodies, [1.0, 2.0, 9.0], threshold=5.0))  # one above
+    assert math.isnan(M.mds(bodies, [1.0, 2.0, 3.0], threshold=5.0))  # none above
+    assert math.isnan(M.mds(bodies, [5.0, 5.0, 9.0], threshold=5.0))  # ties at the threshold do not count
 
 
 def test_mean_hamming_needs_two_bodies():
@@ -209,16 +214,15 @@ def test_high_performer_threshold_validation():
 
 # ----------------------------------------------------------------------------------------- ACR
 
+
 def test_acr_simple_sequences():
     # f* = 10, best [2, 6, 8] -> e = [8, 4, 2]: ACR_1 = 1 - 4/8 = 0.5, ACR_2 = 1 - (2/8)^(1/2) = 0.5
     np.testing.assert_allclose(M.acr_curve([2.0, 6.0, 8.0], 10.0), [0.5, 0.5], rtol=1e-12)
     assert M.acr([2.0, 6.0, 8.0], 10.0) == pytest.approx(0.5)
     # best [2, 6, 6, 9] -> e = [8, 4, 4, 1]: ACR = [1 - 1/2, 1 - (1/2)^(1/2), 1 - (1/8)^(1/3)]
-    np.testing.assert_allclose(M.acr_curve([2.0, 6.0, 6.0, 9.0], 10.0),
-                               [0.5, 0.2928932188134524, 0.5], rtol=1e-12)
+    np.testing.assert_allclose(M.acr_curve([2.0, 6.0, 6.0, 9.0], 10.0), [0.5, 0.2928932188134524, 0.5], rtol=1e-12)
     # a per-generation maximum that drops (5 < 6) is turned into the best so far first
-    np.testing.assert_allclose(M.acr_curve([2.0, 6.0, 5.0, 9.0], 10.0),
-                               [0.5, 0.2928932188134524, 0.5], rtol=1e-12)
+    np.testing.assert_allclose(M.acr_curve([2.0, 6.0, 5.0, 9.0], 10.0), [0.5, 0.2928932188134524, 0.5], rtol=1e-12)
     # no progress at all -> ACR 0
     assert M.acr([3.0, 3.0, 3.0], 10.0) == 0.0
 
@@ -257,6 +261,7 @@ def test_estimate_f_star_is_pooled_maximum():
 
 
 # ----------------------------------------------------------------------------------------- shared validation
+
 
 @pytest.mark.parametrize("fn", [M.best_so_far, M.cfta])
 def test_fitness_validation(fn):

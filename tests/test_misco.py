@@ -1,4 +1,5 @@
 """The MISCO loop: schedule, A-B balancing, bounded proposals, recompiles, the CLI, and kill-and-resume."""
+
 import json
 import os
 import signal
@@ -32,18 +33,21 @@ def test_vae_update_schedule_matches_the_code():
 
 
 def test_ab_select_elites_then_softmax_draws():
-    fitness = jnp.array([0.0, 5.0, 1.0, 9.0, 3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 7.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                         0.0, 0.0, 4.0, 0.0])
+    fitness = jnp.array(
+        [0.0, 5.0, 1.0, 9.0, 3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 7.0, 2.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 4.0, 0.0]
+    )
     count = 21  # the last entry is padding and must never be drawn
-    idx, mask = ab_select(jax.random.PRNGKey(0), fitness, count, max_batch=50, max_elites=35, elites=True, tau=1.5,
-                          paper_alpha=False)
+    idx, mask = ab_select(
+        jax.random.PRNGKey(0), fitness, count, max_batch=50, max_elites=35, elites=True, tau=1.5, paper_alpha=False
+    )
     n, n_elite = 10, 2  # floor(21 / 2), floor(21 / 10)
     assert int(mask.sum()) == n and bool(mask[:n].all())
     assert idx[:n_elite].tolist() == [3, 10]  # the two fittest, best first
     assert int(jnp.max(idx[:n])) < count
     # MISCO-B has no elite quota; draws with tau = 1.5 concentrate on the fittest body
-    idx_b, _ = ab_select(jax.random.PRNGKey(1), fitness, count, max_batch=2000, max_elites=35, elites=False,
-                         tau=1.5, paper_alpha=False)
+    idx_b, _ = ab_select(
+        jax.random.PRNGKey(1), fitness, count, max_batch=2000, max_elites=35, elites=False, tau=1.5, paper_alpha=False
+    )
     share = float(jnp.mean(idx_b == 3))
     p = np.exp(1.5 * np.asarray(fitness[:count]))
     assert share == pytest.approx(p[3] / p.sum(), abs=0.03)
@@ -51,20 +55,31 @@ def test_ab_select_elites_then_softmax_draws():
 
 def test_batch_slots_hold_every_batch_the_pool_can_reach():
     from misco_jax.algorithms.pool import batch_slots
+
     assert batch_slots(50, 1000) == 50 and batch_slots(50, 16) == 8 and batch_slots(50, 1) == 1
     capacity = 16  # a pool of 8 bodies x 2 generations
     fitness = jnp.linspace(0.0, 1.0, capacity)
     for count in range(capacity + 1):
-        idx, mask = ab_select(jax.random.PRNGKey(count), fitness, count, max_batch=50, max_elites=35, elites=True,
-                              tau=1.5, paper_alpha=False, slots=batch_slots(50, capacity))
+        idx, mask = ab_select(
+            jax.random.PRNGKey(count),
+            fitness,
+            count,
+            max_batch=50,
+            max_elites=35,
+            elites=True,
+            tau=1.5,
+            paper_alpha=False,
+            slots=batch_slots(50, capacity),
+        )
         assert idx.shape == (8,) and int(mask.sum()) == min(count // 2, 50)
         assert int(jnp.max(jnp.where(mask, idx, 0))) < max(count, 1)
 
 
 def test_ab_select_paper_alpha():
     fitness = jnp.arange(40, dtype=jnp.float64)
-    idx, mask = ab_select(jax.random.PRNGKey(0), fitness, 40, max_batch=50, max_elites=35, elites=True, tau=1.5,
-                          paper_alpha=True)
+    idx, mask = ab_select(
+        jax.random.PRNGKey(0), fitness, 40, max_batch=50, max_elites=35, elites=True, tau=1.5, paper_alpha=True
+    )
     assert int(mask.sum()) == 20
     assert idx[:14].tolist() == list(range(39, 25, -1))  # floor(0.7 * 20) elites
 
@@ -103,8 +118,15 @@ def _fake_evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):
 # misco-a (one task, the VAE) also runs, with the same checks, in tests/test_optimisation.py
 @pytest.mark.parametrize("algo", ["misco-b-no-vae", "misco-a-no-vae"])
 def test_loop_keeps_valid_unique_generations_without_recompiling(algo):
-    config = misco.MiscoConfig(tasks=("Walker-v0", "Climber-v0"), algo=algo, pop_size=10, generations=4,
-                               vae_updates_low=20, vae_updates_high=40, ppo=TINY_PPO)
+    config = misco.MiscoConfig(
+        tasks=("Walker-v0", "Climber-v0"),
+        algo=algo,
+        pop_size=10,
+        generations=4,
+        vae_updates_low=20,
+        vae_updates_high=40,
+        ppo=TINY_PPO,
+    )
     state = misco.init(jax.random.PRNGKey(0), config)
     chex.clear_trace_counter()
     algo = misco.MiscoAlgorithm(config, programs=EDAPrograms(config, max_traces=1))
@@ -125,8 +147,15 @@ def test_pool_is_full_error():
 
 # ------------------------------------------------------------------------------------------- the CLI
 def _run_cli(args, env, **kw):
-    return subprocess.Popen([sys.executable, "-m", "experiments.run", "--no-progress", *args], cwd=ROOT, env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+    return subprocess.Popen(
+        [sys.executable, "-m", "experiments.run", "--no-progress", *args],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kw,
+    )
 
 
 def _evaluations(path):
@@ -140,8 +169,16 @@ def test_kill_and_resume_gives_the_same_run(tmp_path, cli_env):
     proc = _run_cli(base + ["--out", str(full)], cli_env)
     out, err = proc.communicate(timeout=900)
     assert proc.returncode == 0, err[-3000:]
-    for name in ("config.json", "evaluations.jsonl", "pool.npz", "best/Walker-v0.png", "best/Walker-v0.gif",
-                 "plots/best_fitness.png", "plots/cfta.png", "plots/kde.png"):
+    for name in (
+        "config.json",
+        "evaluations.jsonl",
+        "pool.npz",
+        "best/Walker-v0.png",
+        "best/Walker-v0.gif",
+        "plots/best_fitness.png",
+        "plots/cfta.png",
+        "plots/kde.png",
+    ):
         assert (full / name).exists(), name
     assert "| Walker-v0 | fast | 9 |" in err  # the closing summary table: task, physics, evaluations
     assert "same in exact" in err  # the best controller re-scored in exact
@@ -176,10 +213,12 @@ def test_kill_and_resume_gives_the_same_run(tmp_path, cli_env):
     assert (killed / "evaluations.jsonl").read_bytes() == before
 
     # different flags on resume, an existing run without --resume, and unknown names are refused
-    for args, message in [(base[:-1] + ["5", "--out", str(killed), "--resume"], "different settings"),
-                          (base + ["--out", str(full)], "already holds a run"),
-                          (["--tasks", "Walker-v9", "--out", str(tmp_path / "x")], "Climber-v0"),
-                          (["--algo", "misco-z", "--out", str(tmp_path / "y")], "misco-b-no-vae")]:
+    for args, message in [
+        (base[:-1] + ["5", "--out", str(killed), "--resume"], "different settings"),
+        (base + ["--out", str(full)], "already holds a run"),
+        (["--tasks", "Walker-v9", "--out", str(tmp_path / "x")], "Climber-v0"),
+        (["--algo", "misco-z", "--out", str(tmp_path / "y")], "misco-b-no-vae"),
+    ]:
         proc = _run_cli(args, cli_env)
         out, err = proc.communicate(timeout=300)
         assert proc.returncode == 2 and message in err, (args, err[-2000:])

@@ -1,4 +1,5 @@
 """MEC-VAE and UMDA: parameter counts, init, encoding, NCA wiring, sampling, loss, training steps, retracing."""
+
 import math
 
 import misco_jax  # noqa: F401  (x64 on: everything below must stay float32 explicitly)
@@ -32,23 +33,33 @@ def _shapes(config):
     return jax.eval_shape(lambda k: m.init_params(k, config), jax.random.PRNGKey(0))
 
 
-@pytest.mark.parametrize("config,total", [
-    (CFG, 322_693),
-    (m.MECVAEConfig(variant="no_nca"), 297_989),
-    (m.MECVAEConfig(variant="attention"), 347_909),
-    (m.MECVAEConfig(variant="attention", attention_mask="local"), 347_909),
-    (m.MECVAEConfig(condition_encoder=False), 322_693 - 128 * 128),
-    (m.MECVAEConfig(nca_update="concat"), 322_693 + 128 * 64 + 64),
-])
+@pytest.mark.parametrize(
+    "config,total",
+    [
+        (CFG, 322_693),
+        (m.MECVAEConfig(variant="no_nca"), 297_989),
+        (m.MECVAEConfig(variant="attention"), 347_909),
+        (m.MECVAEConfig(variant="attention", attention_mask="local"), 347_909),
+        (m.MECVAEConfig(condition_encoder=False), 322_693 - 128 * 128),
+        (m.MECVAEConfig(nca_update="concat"), 322_693 + 128 * 64 + 64),
+    ],
+)
 def test_param_counts(config, total):
     assert m.param_count(_shapes(config)) == total
 
 
 def test_block_counts():
     assert m.block_param_counts(_shapes(CFG)) == {
-        "encoder": 98_560, "embeddings": 704, "prior": 82_560, "phi": 74_176, "nca": 24_704, "output": 41_989}
+        "encoder": 98_560,
+        "embeddings": 704,
+        "prior": 82_560,
+        "phi": 74_176,
+        "nca": 24_704,
+        "output": 41_989,
+    }
     assert m.block_param_counts(_shapes(m.MECVAEConfig(variant="attention")))["attention"] == 3 * (
-        3 * 64 * 64 + 3 * 64 + 64 * 64 + 64)
+        3 * 64 * 64 + 3 * 64 + 64 * 64 + 64
+    )
 
 
 def test_init_float32_and_distributions(params):
@@ -109,14 +120,17 @@ def _decoder_wiring(params, key):
     leaves, tree = jax.tree_util.tree_flatten(params)
     noise = 0.05 * jax.random.normal(key, (sum(x.size for x in leaves),), jnp.float32)
     offsets = np.cumsum([0] + [x.size for x in leaves])
-    big = jax.tree_util.tree_unflatten(tree, [noise[a:b].reshape(x.shape) for a, b, x in
-                                              zip(offsets[:-1], offsets[1:], leaves)])
+    big = jax.tree_util.tree_unflatten(
+        tree, [noise[a:b].reshape(x.shape) for a, b, x in zip(offsets[:-1], offsets[1:], leaves)]
+    )
     latents = jax.random.normal(jax.random.fold_in(key, 1), (2, 128), jnp.float32)
     rows = jnp.repeat(jnp.arange(5), 5)
     cols = jnp.tile(jnp.arange(5), 5)
     pos = jnp.concatenate([big["emb_x"][rows], big["emb_x"][cols]], -1)
-    h = _mlp(big["phi"], jnp.concatenate([jnp.broadcast_to(latents[:, None], (2, 25, 128)),
-                                          jnp.broadcast_to(pos, (2, 25, 128))], -1)).reshape(2, 5, 5, 64)
+    h = _mlp(
+        big["phi"],
+        jnp.concatenate([jnp.broadcast_to(latents[:, None], (2, 25, 128)), jnp.broadcast_to(pos, (2, 25, 128))], -1),
+    ).reshape(2, 5, 5, 64)
     h = jax.lax.fori_loop(0, 30, lambda _, h: h + _mlp(big["nca"]["rule"], m.neighbour_stack(h)), h)
     return m.decode_logits(big, latents, CFG), _mlp(big["output"], h)
 
@@ -174,10 +188,17 @@ def _loss_checks(params, key, bodies, tasks):
     loss, grads = jax.value_and_grad(m.elbo_loss)(params, key, bodies, tasks, CFG)
     emb = params["emb_y"]
     ref, (g_enc, g_prior) = jax.value_and_grad(_loss_two_embeddings, argnums=(1, 2))(
-        params, emb, emb, key, bodies, tasks)
-    return {"loss": loss, "grads": grads, "terms": m.elbo_terms(params, key, bodies, tasks, CFG),
-            "weighted": m.elbo_loss(params, key, bodies, tasks, CFG, weights),
-            "ref": ref, "g_enc": g_enc, "g_prior": g_prior}
+        params, emb, emb, key, bodies, tasks
+    )
+    return {
+        "loss": loss,
+        "grads": grads,
+        "terms": m.elbo_terms(params, key, bodies, tasks, CFG),
+        "weighted": m.elbo_loss(params, key, bodies, tasks, CFG, weights),
+        "ref": ref,
+        "g_enc": g_enc,
+        "g_prior": g_prior,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -224,12 +245,16 @@ def test_adam_steps_reduce_loss(params, batch):
     assert all(x.dtype in (jnp.float32, jnp.int32) for x in jax.tree_util.tree_leaves(state))
 
 
-@pytest.mark.parametrize("config,with_grad", [
-    # Gradients only where a variant adds a risk of its own (attention's -inf mask inside a softmax).
-    (m.MECVAEConfig(variant="no_nca"), False),
-    (m.MECVAEConfig(variant="attention"), True),
-    (m.MECVAEConfig(nca_update="concat", kl="analytic", condition_encoder=False, num_tasks=2), False),
-], ids=["no_nca", "attention", "concat_analytic_no_condition"])
+@pytest.mark.parametrize(
+    "config,with_grad",
+    [
+        # Gradients only where a variant adds a risk of its own (attention's -inf mask inside a softmax).
+        (m.MECVAEConfig(variant="no_nca"), False),
+        (m.MECVAEConfig(variant="attention"), True),
+        (m.MECVAEConfig(nca_update="concat", kl="analytic", condition_encoder=False, num_tasks=2), False),
+    ],
+    ids=["no_nca", "attention", "concat_analytic_no_condition"],
+)
 def test_variants_init_and_train(config, with_grad, batch):
     # Sampling differs from the loss's decoder pass only in the variant-independent prior and categorical
     # draws, so the loss (and its gradient) covers each variant's decoder; each compile costs seconds.
@@ -285,8 +310,9 @@ def _umda_run(key, bodies):
 
 
 def test_umda():
-    bodies = jnp.stack([jnp.full((5, 5), 3, jnp.int32), jnp.full((5, 5), 3, jnp.int32).at[0, 0].set(1),
-                        jnp.full((5, 5), 4, jnp.int32)])
+    bodies = jnp.stack(
+        [jnp.full((5, 5), 3, jnp.int32), jnp.full((5, 5), 3, jnp.int32).at[0, 0].set(1), jnp.full((5, 5), 4, jnp.int32)]
+    )
     r = jax.tree_util.tree_map(np.asarray, _umda_run(jax.random.PRNGKey(0), bodies))
     assert r["gen0"].shape == (400, 5, 5) and r["gen0"].dtype == np.int32
     assert np.all(np.abs(np.bincount(r["gen0"].ravel(), minlength=5) / r["gen0"].size - 0.2) < 0.02)

@@ -1,4 +1,5 @@
 """MorphVAE: the reference's parameter count, init, the ELBO by hand, the Adam reset, and the EDA loop."""
+
 import dataclasses
 import math
 
@@ -62,8 +63,9 @@ def test_elbo_by_hand(params):
     h = q_loc + q_scale * jax.random.normal(key, q_loc.shape, jnp.float32)
     logits = np.asarray(m.decode_logits(params, h, CFG), np.float64).reshape(4, 25, 5)
     x = np.asarray(bodies).reshape(4, 25)
-    log_px = np.array([sum(logits[b, v, x[b, v]] - np.log(np.exp(logits[b, v]).sum()) for v in range(25))
-                       for b in range(4)])
+    log_px = np.array(
+        [sum(logits[b, v, x[b, v]] - np.log(np.exp(logits[b, v]).sum()) for v in range(25)) for b in range(4)]
+    )
 
     def logpdf(z, loc, scale):
         z, loc, scale = (np.asarray(a, np.float64) for a in (z, loc, scale))
@@ -117,8 +119,14 @@ def test_generation0_adam_reset_and_update_count():
 
 
 def test_loop_valid_unique_budget_and_no_retrace():
-    config = algo_mod.Config(tasks=("Walker-v0", "Climber-v0"), pop_size=8, generations=3, vae_updates_low=5,
-                             vae_updates_high=9, ppo=TINY_PPO)
+    config = algo_mod.Config(
+        tasks=("Walker-v0", "Climber-v0"),
+        pop_size=8,
+        generations=3,
+        vae_updates_low=5,
+        vae_updates_high=9,
+        ppo=TINY_PPO,
+    )
     assert [config.vae_updates(g) for g in range(3)] == [5, 7, 9]
     chex.clear_trace_counter()
     algo = algo_mod.Algorithm(config, programs=EDAPrograms(config, max_traces=1))  # a retrace raises

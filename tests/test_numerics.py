@@ -1,4 +1,5 @@
 """The simulator's exact arithmetic (misco_jax.sim.numerics) rounds like unfused C on this machine's ISA."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,9 +15,15 @@ def _data(n=20000, seed=0):
 def test_guarded_products_round_like_unfused_c():
     a, b, c, d = _data()
     with jax.enable_x64(True):
-        got = jax.jit(lambda a, b, c, d: (nm.mul(a, b) + c, c - nm.mul(a, b), nm.mul(a, b) + nm.mul(c, d),
-                                          nm.dot2(jnp.stack([a, c], -1), jnp.stack([b, d], -1)),
-                                          nm.cross(jnp.stack([a, c], -1), jnp.stack([b, d], -1))))(a, b, c, d)
+        got = jax.jit(
+            lambda a, b, c, d: (
+                nm.mul(a, b) + c,
+                c - nm.mul(a, b),
+                nm.mul(a, b) + nm.mul(c, d),
+                nm.dot2(jnp.stack([a, c], -1), jnp.stack([b, d], -1)),
+                nm.cross(jnp.stack([a, c], -1), jnp.stack([b, d], -1)),
+            )
+        )(a, b, c, d)
     want = (a * b + c, c - a * b, a * b + c * d, a * b + c * d, a * d - c * b)
     for g, w in zip(got, want):
         np.testing.assert_array_equal(np.asarray(g), w)
@@ -48,4 +55,3 @@ def test_tanh_follows_the_c_library():
     # glibc picks an FMA build of expm1 on CPUs with FMA: measured, 0.07 % of these differ, by <= 3 ulp
     assert ulp.max() <= 4.0
     assert np.mean(got != want) < 0.01
-

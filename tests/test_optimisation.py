@@ -1,5 +1,6 @@
 """MISCO-A, MISCO-B and MorphVAE optimise: on a cheap stand-in objective their model update raises the
 fitness within a few generations, and the same loop with an update that does nothing does not."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -29,8 +30,7 @@ class _NoUpdate:
 
     def __init__(self, progs):
         self._progs = progs
-        self.update = lambda params, opt, key, pool, n, reset: progs.update(params, opt, key, pool, jnp.int32(0),
-                                                                            reset)
+        self.update = lambda params, opt, key, pool, n, reset: progs.update(params, opt, key, pool, jnp.int32(0), reset)
 
     def __getattr__(self, name):  # sample, init_params, optimizer: the real ones
         return getattr(self._progs, name)
@@ -39,11 +39,15 @@ class _NoUpdate:
 def _algorithm(name: str, broken: bool):
     common = dict(tasks=("Walker-v0",), pop_size=10, ppo=TINY_PPO)
     if name == "morphvae":
-        config, cls = morphvae.Config(generations=6, vae_updates_low=200, vae_updates_high=400, **common), \
-            morphvae.Algorithm
+        config, cls = (
+            morphvae.Config(generations=6, vae_updates_low=200, vae_updates_high=400, **common),
+            morphvae.Algorithm,
+        )
     else:
-        config, cls = misco.MiscoConfig(algo=name, generations=5, vae_updates_low=30, vae_updates_high=60,
-                                        **common), misco.MiscoAlgorithm
+        config, cls = (
+            misco.MiscoConfig(algo=name, generations=5, vae_updates_low=30, vae_updates_high=60, **common),
+            misco.MiscoAlgorithm,
+        )
     if broken:
         base = cls
         cls = type("Broken", (base,), {"programs": lambda self: _NoUpdate(base.programs(self))})
@@ -73,6 +77,7 @@ def test_bounded_tracing_raises_on_a_retrace():
     """What the no-recompile tests rely on: misco_jax.tracing.jit(fn, n) raises at the (n + 1)-th trace."""
     import chex
     from misco_jax import tracing
+
     chex.clear_trace_counter()
     f = tracing.jit(lambda x: x * 2, max_traces=1)
     f(jnp.ones(3))

@@ -1,4 +1,5 @@
 """`python -m misco_jax.parity`: the project's own replay of recorded EvoGym runs."""
+
 import os
 
 import numpy as np

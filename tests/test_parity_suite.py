@@ -1,8 +1,10 @@
-"""Parity of the further EvoGym tasks (evogym-tasks-suite.md) with EvoGym 2.0.0: one recorded case per
-task, trimmed to 100 steps (tests/data/parity_suite, made by tests/data/make_parity_subset.py).
+"""Parity of the further EvoGym tasks (docs/evogym.md#the-further-tasks) with EvoGym 2.0.0: one recorded
+case per task, trimmed to 100 steps (tests/data/parity_suite, made by tests/data/make_parity_subset.py).
 
-The full replay of every recorded case (`-m parity_full`, not run by CI) reads the reference folder
-named by MISCO_PARITY_DIR (default ../shared/reference) and skips where it is missing."""
+The full replay of every recorded case (`-m parity_full`, not run by CI) needs the full recorded sets
+(not shipped; see CONTRIBUTING.md): it reads the folder named by MISCO_PARITY_DIR (an optional
+development input, see REFERENCE below) and skips where it is missing."""
+
 import glob
 import os
 
@@ -22,19 +24,21 @@ def _replay(ref):
 
 
 def _errors(ref, got):
-    """The drifts parity.py measures: over the first 50 steps, and the reward up to the last snapshot
-    before a point reaches the ill-conditioned y = 0 plane (its `regular_horizon`)."""
+    """The drifts `misco_jax.parity` measures: over the first 50 steps, and the reward up to the last snapshot
+    before a point reaches the ill-conditioned y = 0 plane (its `_horizon`)."""
     names = [str(n) for n in ref["object_names"]] if "object_names" in ref.files else []
     moving = [f"object_pos__{n}" for n in names] + (["package_pos"] if "package_pos" in ref.files else [])
     lows = [ref["robot_pos"][:, 1].min(axis=1)] + [ref[k][:, 1].min(axis=1) for k in moving]
     below = np.flatnonzero(np.minimum.reduce(lows) < 0.0)
     h = int(below[0]) if len(below) else len(ref["robot_pos"])
-    r = {"pos_short": np.abs(got["robot_pos"][:51] - ref["robot_pos"][:51]).max(),
-         "vel_short": np.abs(got["robot_vel"][:51] - ref["robot_vel"][:51]).max(),
-         "obs_reset": np.abs(got["obs"][0] - ref["obs"][0]).max(),
-         "obs_short": np.abs(got["obs"][1:51] - ref["obs"][1:51]).max(),
-         "reward": abs(got["reward"][: h - 1].sum() - ref["reward"][: h - 1].sum()),
-         "length_match": len(got["reward"]) == len(ref["reward"])}
+    r = {
+        "pos_short": np.abs(got["robot_pos"][:51] - ref["robot_pos"][:51]).max(),
+        "vel_short": np.abs(got["robot_vel"][:51] - ref["robot_vel"][:51]).max(),
+        "obs_reset": np.abs(got["obs"][0] - ref["obs"][0]).max(),
+        "obs_short": np.abs(got["obs"][1:51] - ref["obs"][1:51]).max(),
+        "reward": abs(got["reward"][: h - 1].sum() - ref["reward"][: h - 1].sum()),
+        "length_match": len(got["reward"]) == len(ref["reward"]),
+    }
     for n in names:
         r[f"obj:{n}"] = np.abs(got["objects"][n][:51] - ref[f"object_pos__{n}"][:51]).max()
     if names:
@@ -111,7 +115,7 @@ def test_fixed_corners_of_a_soft_bridge_stay_put_and_the_rest_sags():
     bridge = got["objects"]["new_object_2"]  # (T+1, 2, 320)
     obj = misco_jax.make("BridgeWalker-v0").world.dynamic_objects[0]
     fixed = immobile_points(compile_object(obj.grid, obj.connections))
-    assert fixed.sum() == 182 and (~fixed).sum() == 138  # suite §7
+    assert fixed.sum() == 182 and (~fixed).sum() == 138  # docs/evogym.md#reference-counts-and-golden-numbers
     np.testing.assert_array_equal(bridge[:, :, fixed], np.broadcast_to(bridge[:1, :, fixed], bridge[:, :, fixed].shape))
     assert np.abs(bridge[-1, 1, ~fixed] - bridge[0, 1, ~fixed]).max() > 1e-3  # the spans sag from t = 0
 
@@ -124,8 +128,8 @@ def test_wingspan_alias_and_goals_argument():
 
 
 def _gift_wrap_area(p):
-    """EvoGym's own hull (evogym-tasks-suite.md §2.4): gift wrapping from the lowest-index leftmost point,
-    then the shoelace formula."""
+    """EvoGym's own hull (docs/evogym.md#hull-area-and-extents): gift wrapping from the lowest-index
+    leftmost point, then the shoelace formula."""
     start = int(np.flatnonzero(p[:, 0] == p[:, 0].min())[0])
     hull, cur = [start], start
     for _ in range(len(p)):
@@ -167,10 +171,12 @@ def test_hull_area_matches_gift_wrapping_with_padding_and_collinear_points():
 
 # ------------------------------------------------------------------------------------------------
 # the full replay of every recorded case (`python -m pytest -m parity_full tests/test_parity_suite.py`;
-# not run by CI: about 18 minutes on 2 cores), held to parity.py --strict's per-task medians
+# not run by CI: about 18 minutes on 2 cores), held to the strict parity level's per-task medians;
+# MISCO_PARITY_DIR names the folder of recorded sets (optional; the default is a development layout)
 
-REFERENCE = os.environ.get("MISCO_PARITY_DIR", os.path.join(os.path.dirname(__file__), "..", "..", "shared",
-                                                            "reference"))
+REFERENCE = os.environ.get(
+    "MISCO_PARITY_DIR", os.path.join(os.path.dirname(__file__), "..", "..", "shared", "reference")
+)
 FULL = sorted(glob.glob(os.path.join(REFERENCE, "evogym-trajectories*", "*.npz")))
 STRICT_MEDIANS = {"pos_short": 1e-6, "obs_short": 1e-5, "obj_short": 1e-5, "reward": 1e-4}
 
@@ -184,7 +190,9 @@ def _full_tasks():
 def test_full_replay_meets_the_strict_medians(task):
     if not FULL:
         pytest.skip(f"no recorded cases under {REFERENCE} (set MISCO_PARITY_DIR)")
-    rows = [_errors(ref, _replay(ref)) for ref in (np.load(p) for p in FULL if os.path.basename(p).startswith(task + "__"))]
+    rows = [
+        _errors(ref, _replay(ref)) for ref in (np.load(p) for p in FULL if os.path.basename(p).startswith(task + "__"))
+    ]
     missed = []
     for key, limit in STRICT_MEDIANS.items():
         vals = [r[key] for r in rows if key in r]

@@ -1,4 +1,5 @@
 """Physics rules on hand-made cases: the instability detector, the abort snapshot, contact, clamps."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -45,6 +46,7 @@ def test_abort_reports_the_previous_snapshot(monkeypatch, kind):
     obs0, state = env.reset_to_layout(0, params)
     step = env.step_no_reset
     obs1, state1, _, _, _ = jax.jit(step)(state, jnp.full(env.action_size, 1.3), params)
+
     def fake(overlap, body):  # the detector fires in the first substep of the next env step
         return jnp.ones(jnp.shape(body), bool) if kind == "fast" else jnp.array(True)
 
@@ -118,18 +120,27 @@ def test_compact_returns_the_true_indices_of_a_rank_range_in_order():
     rng = np.random.default_rng(3)
     # the last three use the binary search for words (size x words >= physics.SEARCH_FROM), as
     # contact_demand's single chunk does (11,600 corner tests into as many slots for a 5x5 body)
-    cases = [(700, 96, 0.12), (700, 96, 0.5), (768, 48, 0.03), (37, 64, 0.6), (64, 10, 0.0), (33, 40, 1.0),
-             (2900, 1450, 0.1), (11600, 11600, 0.02), (4100, 4100, 1.0)]
+    cases = [
+        (700, 96, 0.12),
+        (700, 96, 0.5),
+        (768, 48, 0.03),
+        (37, 64, 0.6),
+        (64, 10, 0.0),
+        (33, 40, 1.0),
+        (2900, 1450, 0.1),
+        (11600, 11600, 0.02),
+        (4100, 4100, 1.0),
+    ]
     compact = jax.jit(jax.vmap(physics.compact, in_axes=(0, None, 0)), static_argnums=1)
     for n, size, p in cases:
         masks = rng.random((6, n)) < p
         starts = np.array([0, 0, 1, size, 3 * size + 5, n])  # chunks from the first, later, past the end
         idx, count = compact(jnp.asarray(masks), size, jnp.asarray(starts, jnp.int32))
         for m, s0, got, k in zip(masks, starts, np.asarray(idx), np.asarray(count)):
-            want = np.flatnonzero(m)[s0:s0 + size]
+            want = np.flatnonzero(m)[s0 : s0 + size]
             assert k == m.sum()  # the true count, whatever the chunk (the chunk loop reads it)
-            np.testing.assert_array_equal(got[:len(want)], want)
-            assert np.all(got[len(want):] == 0)
+            np.testing.assert_array_equal(got[: len(want)], want)
+            assert np.all(got[len(want) :] == 0)
 
 
 def test_reach_filter_drops_only_pairs_without_contacts():
@@ -137,6 +148,7 @@ def test_reach_filter_drops_only_pairs_without_contacts():
     with and without it are the same bits, on landings (Jumper) and robot-package contact (Carrier),
     and it must actually drop pairs (adjacent cells of one body)."""
     from misco_jax.bodies import sample_robot
+
     rng = np.random.default_rng(3)
     dropped = 0
     for task in ("Jumper-v0", "Carrier-v0"):
@@ -151,6 +163,7 @@ def test_reach_filter_drops_only_pairs_without_contacts():
                 a = jax.random.uniform(k, (env.action_size,), minval=0.6, maxval=1.6)
                 _, s, *_ = env.step_no_reset(s, a, params.replace(body=body))
                 return s, s.sim
+
             return jax.lax.scan(one, st, jax.random.split(key, 40))[1]
 
         sims = jax.jit(jax.vmap(rollout))(state, params.body, keys)
@@ -158,8 +171,9 @@ def test_reach_filter_drops_only_pairs_without_contacts():
         def both(pos, fd, body):
             cap = env.capacity
             c = physics._contact_inputs(pos, body, params.terrain, 0)
-            ds, sid, _ = physics.window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"],
-                                                   cap.window)
+            ds, sid, _ = physics.window_candidates(
+                c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"], cap.window
+            )
             iu, ju = np.triu_indices(c["overlap"].shape[0], k=1)
             unfiltered = c["overlap"].reshape(-1)[jnp.asarray(iu * c["overlap"].shape[0] + ju)]
             out = [physics._ordered_contact(c, dd, ds, sid, fd, cap) for dd in (c["dd_mask"], unfiltered)]

@@ -1,7 +1,7 @@
 """Population PPO: configs, vmapped-vs-sequential equality, recompiles, padding, controllers and the CLI."""
+
 import dataclasses
 import json
-import os
 
 import jax
 import jax.numpy as jnp
@@ -11,8 +11,13 @@ import pytest
 import misco_jax
 from misco_jax.rl import networks as nets
 from misco_jax.rl.config import PPOConfig, PPOHyperparams
-from misco_jax.rl.controller import (actor_action, closed_loop_returns, export_controller, load_controller,
-                                     save_controller)
+from misco_jax.rl.controller import (
+    actor_action,
+    closed_loop_returns,
+    export_controller,
+    load_controller,
+    save_controller,
+)
 from misco_jax.rl.normalize import init_rms, update_rms
 from misco_jax.rl.ppo import PopulationTrainer, _normalised_obs, prepare, train
 
@@ -32,12 +37,20 @@ def trained_together(walker):
     return keys, train(keys, walker, SMALL_BODIES, SMALL)
 
 
-@pytest.mark.parametrize("kwargs, message", [
-    (dict(num_envs=0), "num_envs"), (dict(num_steps=-4), "num_steps"), (dict(num_updates=0), "num_updates"),
-    (dict(num_minibatches=3), "does not divide"), (dict(update_epochs=1.5), "update_epochs"),
-    (dict(protocol="best"), "protocol"), (dict(hidden_sizes=(64, 0)), "hidden_sizes"),
-    (dict(hyper=PPOHyperparams(gamma=1.5)), "gamma"), (dict(hyper=PPOHyperparams(learning_rate=0.0)), "learning_rate"),
-])
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        (dict(num_envs=0), "num_envs"),
+        (dict(num_steps=-4), "num_steps"),
+        (dict(num_updates=0), "num_updates"),
+        (dict(num_minibatches=3), "does not divide"),
+        (dict(update_epochs=1.5), "update_epochs"),
+        (dict(protocol="best"), "protocol"),
+        (dict(hidden_sizes=(64, 0)), "hidden_sizes"),
+        (dict(hyper=PPOHyperparams(gamma=1.5)), "gamma"),
+        (dict(hyper=PPOHyperparams(learning_rate=0.0)), "learning_rate"),
+    ],
+)
 def test_bad_configs_raise_clear_errors(kwargs, message):
     with pytest.raises(ValueError, match=message):
         PPOConfig(**kwargs)
@@ -72,7 +85,7 @@ def test_running_mean_std_matches_numpy():
 def test_vmapped_training_equals_one_by_one(walker, trained_together):
     keys, (controllers, fitness, metrics) = trained_together
     for i, body in enumerate(SMALL_BODIES):
-        c_i, f_i, m_i = train(keys[i:i + 1], walker, [body], SMALL)
+        c_i, f_i, m_i = train(keys[i : i + 1], walker, [body], SMALL)
         together = jax.tree.map(lambda x: np.asarray(x[i]), controllers.params)
         alone = jax.tree.map(lambda x: np.asarray(x[0]), c_i.params)
         jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, atol=1e-5), together, alone)
@@ -85,6 +98,7 @@ def test_vmapped_training_equals_one_by_one(walker, trained_together):
 
 def test_new_population_does_not_recompile(walker, trained_together):
     import chex
+
     chex.clear_trace_counter()
     trainer = PopulationTrainer(walker, dataclasses.replace(SMALL, hyper=PPOHyperparams()), max_traces=1)
     other = [[[1, 3, 3], [4, 0, 4]], [[3, 3], [3, 3]], WALKER_BODY]
@@ -142,15 +156,17 @@ def test_controller_file_roundtrip_and_errors(walker, trained_together, tmp_path
     hyper = PPOHyperparams().as_arrays(1)
     hyper = jax.tree.map(lambda x: x[0], hyper)
     mean = nets.action_mean(one.params, _normalised_obs(one.obs_rms, obs_padded, walker.obs_mask(params), hyper))
-    np.testing.assert_allclose(ctrl.policy_mean(obs), np.asarray(mean)[:len(ctrl.mean_b)], atol=1e-5)
+    np.testing.assert_allclose(ctrl.policy_mean(obs), np.asarray(mean)[: len(ctrl.mean_b)], atol=1e-5)
     assert np.all((ctrl(obs * 1e3) >= 0.6) & (ctrl(obs * 1e3) <= 1.6))
     # the padded in-graph actor (used for the run directory's animations) acts like the numpy callable
     actor = ctrl.padded_actor(walker.obs_mask(params), walker.action_size)
     for scale in (1.0, 1e3):
         padded = jnp.asarray(obs_padded) * scale
-        np.testing.assert_allclose(np.asarray(actor_action(actor, padded)),
-                                   walker.pad_action(ctrl(np.asarray(padded)[np.asarray(walker.obs_mask(params))]),
-                                                     params), atol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(actor_action(actor, padded)),
+            walker.pad_action(ctrl(np.asarray(padded)[np.asarray(walker.obs_mask(params))]), params),
+            atol=1e-5,
+        )
     with pytest.raises(ValueError, match="selects"):
         ctrl.padded_actor(np.ones(walker.obs_size, bool), walker.action_size)
     with pytest.raises(ValueError, match="shape"):
@@ -176,10 +192,26 @@ def test_short_run_improves_walker_return(walker):
 
 def test_cli_writes_results_and_loadable_controllers(tmp_path, capsys):
     from experiments.train import main
+
     out = tmp_path / "run"
     bodies = json.dumps([[[3, 3, 3], [3, 0, 3]], WALKER_BODY])
-    main(["--task", "Walker-v0", "--bodies", bodies, "--updates", "2", "--seeds", "0", "5", "--out", str(out),
-          "--json", "--no-progress"])
+    main(
+        [
+            "--task",
+            "Walker-v0",
+            "--bodies",
+            bodies,
+            "--updates",
+            "2",
+            "--seeds",
+            "0",
+            "5",
+            "--out",
+            str(out),
+            "--json",
+            "--no-progress",
+        ]
+    )
     printed = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     on_disk = json.loads((out / "results.json").read_text())
     assert printed == on_disk and len(on_disk) == 4

@@ -1,4 +1,5 @@
 """experiments.report on synthetic run directories: hand-computed tables, every output written, clear errors."""
+
 import csv
 import io
 import json
@@ -17,14 +18,16 @@ B_BODY[0] = 4
 
 # algo -> seed -> task -> fitness in evaluation order (generation = index // POP)
 FITNESS = {
-    "misco-a": {0: {"Walker-v0": [1, 2, 3, 7], "Climber-v0": [3, 1, 1, 1]},
-                1: {"Walker-v0": [2, 2, 2, 6], "Climber-v0": [1, 3, 1, 1]}},
-    "misco-b": {0: {"Walker-v0": [1, 1, 1, 1]},
-                1: {"Walker-v0": [0, 1, 2, 3]}},
-    "ga": {0: {"Walker-v0": [5, 0, 0, 0], "Climber-v0": [1, 1, 1, 2]},
-           1: {"Walker-v0": [5, 0, 0, 0], "Climber-v0": [2, 2, 2, 2]}},
-    "misco-a-no-nca": {0: {"Walker-v0": [0, 0, 0, 0]},
-                       1: {"Walker-v0": [1, 1, 1, 1]}},
+    "misco-a": {
+        0: {"Walker-v0": [1, 2, 3, 7], "Climber-v0": [3, 1, 1, 1]},
+        1: {"Walker-v0": [2, 2, 2, 6], "Climber-v0": [1, 3, 1, 1]},
+    },
+    "misco-b": {0: {"Walker-v0": [1, 1, 1, 1]}, 1: {"Walker-v0": [0, 1, 2, 3]}},
+    "ga": {
+        0: {"Walker-v0": [5, 0, 0, 0], "Climber-v0": [1, 1, 1, 2]},
+        1: {"Walker-v0": [5, 0, 0, 0], "Climber-v0": [2, 2, 2, 2]},
+    },
+    "misco-a-no-nca": {0: {"Walker-v0": [0, 0, 0, 0]}, 1: {"Walker-v0": [1, 1, 1, 1]}},
 }
 SPECIAL_BODIES = {("misco-a", 0, "Walker-v0", 3): A_BODY, ("misco-a", 1, "Walker-v0", 3): B_BODY}
 
@@ -32,8 +35,12 @@ SPECIAL_BODIES = {("misco-a", 0, "Walker-v0", 3): A_BODY, ("misco-a", 1, "Walker
 def write_run(path, algo, seed, tasks: dict, extra: str = "", **config):
     """A run directory as experiments.run writes it; each generation evaluates every task in turn."""
     os.makedirs(path)
-    record = {"format": 1, "preset": "tiny", "seed": seed,
-              "config": {"algo": algo, "tasks": list(tasks), "pop_size": POP, "generations": 2, **config}}
+    record = {
+        "format": 1,
+        "preset": "tiny",
+        "seed": seed,
+        "config": {"algo": algo, "tasks": list(tasks), "pop_size": POP, "generations": 2, **config},
+    }
     with open(os.path.join(path, "config.json"), "w") as fh:
         json.dump(record, fh)
     lines = []
@@ -45,8 +52,17 @@ def write_run(path, algo, seed, tasks: dict, extra: str = "", **config):
                 if body is None:
                     body = np.full((5, 5), 1)
                     body[4, i % 5] = 2
-                lines.append(json.dumps({"task": task, "generation": gen, "body": body.tolist(),
-                                         "fitness": float(fits[i]), "seconds": 0.1}))
+                lines.append(
+                    json.dumps(
+                        {
+                            "task": task,
+                            "generation": gen,
+                            "body": body.tolist(),
+                            "fitness": float(fits[i]),
+                            "seconds": 0.1,
+                        }
+                    )
+                )
     with open(os.path.join(path, "evaluations.jsonl"), "w") as fh:
         fh.write("\n".join(lines) + "\n" + extra)
 
@@ -171,8 +187,9 @@ def test_every_output_written(made):
     _, out, rep, log = made
     tables = ("best_fitness", "average_fitness", "mds", "acr", "ablation")
     names = [f"{t}.{ext}" for t in tables for ext in ("md", "csv")]
-    names += [f"figures/{k}_{task}.png" for k in ("best_fitness", "cfta", "kde")
-              for task in ("Walker-v0", "Climber-v0")]
+    names += [
+        f"figures/{k}_{task}.png" for k in ("best_fitness", "cfta", "kde") for task in ("Walker-v0", "Climber-v0")
+    ]
     names += ["figures/radar_best.png", "figures/radar_average.png"]
     for name in names:
         path = os.path.join(out, name)

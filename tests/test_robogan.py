@@ -1,5 +1,6 @@
 """RoboGAN (our approximation): straight-through sampling, the GAN losses, learning a toy target, the GA
 mutation, budget accounting with pending children, uniqueness across the run, no retrace, exact resume."""
+
 import dataclasses
 
 import misco_jax  # noqa: F401  (x64 on: the networks must stay float32 explicitly)
@@ -66,8 +67,9 @@ def test_losses_are_the_non_saturating_gan_loss():
     fake, _ = gan.generate(params["generator"], jax.random.PRNGKey(6), 6, GCFG)
     d = params["discriminator"]
     sig = lambda x: 1 / (1 + np.exp(-np.asarray(x, np.float64)))  # noqa: E731
-    bce = (-np.mean(np.log(sig(gan.discriminate(d, real, GCFG))))
-           - np.mean(np.log(1 - sig(gan.discriminate(d, fake, GCFG)))))
+    bce = -np.mean(np.log(sig(gan.discriminate(d, real, GCFG)))) - np.mean(
+        np.log(1 - sig(gan.discriminate(d, fake, GCFG)))
+    )
     assert float(gan.discriminator_loss(d, real, fake, GCFG)) == pytest.approx(bce, rel=1e-5)
     fake_g, _ = gan.generate(params["generator"], jax.random.PRNGKey(7), 6, GCFG)
     ns = -np.mean(np.log(sig(gan.discriminate(d, fake_g, GCFG))))  # -log D(G(z)), not log(1 - D(G(z)))
@@ -94,8 +96,7 @@ def test_gan_moves_its_samples_towards_the_positives():
         return float(jnp.mean(bodies == 4))
 
     before = share_of_4(state.params)
-    params, _, d_loss, g_loss = progs.update(state.params, state.opt_state, jax.random.PRNGKey(1), pool,
-                                             jnp.int32(300))
+    params, _, d_loss, g_loss = progs.update(state.params, state.opt_state, jax.random.PRNGKey(1), pool, jnp.int32(300))
     after = share_of_4(params)
     assert before < 0.35 and after > 0.75, (before, after)
     assert np.isfinite(d_loss).all() and np.isfinite(g_loss).all()
@@ -136,8 +137,9 @@ def _run(config, key, programs=None):
 
 
 def test_loop_budget_children_uniqueness_improvement_and_no_retrace():
-    config = algo_mod.Config(tasks=("Walker-v0", "Climber-v0"), pop_size=10, generations=5, gan_updates=100,
-                             batch_size=32, ppo=TINY_PPO)
+    config = algo_mod.Config(
+        tasks=("Walker-v0", "Climber-v0"), pop_size=10, generations=5, gan_updates=100, batch_size=32, ppo=TINY_PPO
+    )
     chex.clear_trace_counter()
     progs = algo_mod.Programs(config, max_traces=1)  # a second trace of init, sample or update raises
     algo, state, reports = _run(config, jax.random.PRNGKey(0), progs)

@@ -1,5 +1,6 @@
 """An env batch split over host devices (split_over_devices, the shard_map every parallel program uses):
 the same result per env as on one device."""
+
 import os
 import subprocess
 import sys
@@ -58,6 +59,7 @@ def test_a_batch_split_over_two_devices_matches_one_device(cli_env):
     """Catcher-v0 (a box, per-env layouts, shared terrain), 6 sampled bodies, 40 steps."""
     env = dict(cli_env)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
-    proc = subprocess.run([sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True,
-                          timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-c", SCRIPT], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600
+    )
     assert proc.returncode == 0 and proc.stdout.strip().endswith("OK"), proc.stderr[-3000:]

@@ -1,4 +1,5 @@
 """Sweeps: every algorithm batched in one sweep split over 2 host devices, resume, and the report."""
+
 import json
 import os
 import subprocess
@@ -14,8 +15,23 @@ def _sweep(out, algos, cli_env, extra=()):
     a 2-core CPU (one per core), on any machine."""
     env = dict(cli_env)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
-    args = [sys.executable, "-m", "experiments.sweep", "--algos", ",".join(algos), "--groups", "Walker-v0",
-            "--seeds", "0", "--preset", "tiny", "--out", str(out), "--no-progress", *extra]
+    args = [
+        sys.executable,
+        "-m",
+        "experiments.sweep",
+        "--algos",
+        ",".join(algos),
+        "--groups",
+        "Walker-v0",
+        "--seeds",
+        "0",
+        "--preset",
+        "tiny",
+        "--out",
+        str(out),
+        "--no-progress",
+        *extra,
+    ]
     proc = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=1800)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc.stderr
@@ -32,6 +48,7 @@ def sweep(tmp_path_factory, cli_env):
     split over 2 host devices (23 per device, one a padding copy). That a member's training does not
     depend on the split beyond float32 rounding is tests/test_make_train.py's business."""
     from misco_jax.algorithms.registry import ALGORITHMS
+
     out = tmp_path_factory.mktemp("sweep") / "all"
     log = _sweep(out, ALGORITHMS, cli_env)
     assert f"{len(ALGORITHMS)} runs on 2 device(s)" in log
@@ -40,6 +57,7 @@ def sweep(tmp_path_factory, cli_env):
 
 def test_sweep_resume_of_a_finished_sweep_changes_nothing(sweep, cli_env):
     from misco_jax.algorithms.registry import ALGORITHMS
+
     runs = [f"{algo}-Walker-v0-seed0" for algo in ALGORITHMS]
     before = {n: (sweep / n / "evaluations.jsonl").read_bytes() for n in runs}
     log = _sweep(sweep, ALGORITHMS, cli_env, extra=("--resume",))
@@ -49,15 +67,35 @@ def test_sweep_resume_of_a_finished_sweep_changes_nothing(sweep, cli_env):
 
 def test_sweep_refuses_an_existing_sweep_without_resume(sweep):
     env = dict(os.environ)
-    proc = subprocess.run([sys.executable, "-m", "experiments.sweep", "--algos", "misco-a", "--groups", "Walker-v0",
-                           "--seeds", "0", "--preset", "tiny", "--out", str(sweep)], cwd=ROOT, env=env,
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "experiments.sweep",
+            "--algos",
+            "misco-a",
+            "--groups",
+            "Walker-v0",
+            "--seeds",
+            "0",
+            "--preset",
+            "tiny",
+            "--out",
+            str(sweep),
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 2 and "already holds a run" in proc.stderr
 
 
 def test_every_algorithm_runs_end_to_end_and_the_report_reads_them(sweep, tmp_path):
     """The sweep over every --algo, then the report."""
     from misco_jax.algorithms.registry import ALGORITHMS
+
     out = sweep
     for algo in ALGORITHMS:
         run = out / f"{algo}-Walker-v0-seed0"
@@ -66,8 +104,13 @@ def test_every_algorithm_runs_end_to_end_and_the_report_reads_them(sweep, tmp_pa
         for f in ("config.json", "pool.npz", "plots/best_fitness.png", "best/Walker-v0.png"):
             assert (run / f).exists(), (algo, f)
     report = tmp_path / "report"
-    proc = subprocess.run([sys.executable, "-m", "experiments.report", str(out), "--out", str(report)], cwd=ROOT,
-                          capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-m", "experiments.report", str(out), "--out", str(report)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     for name in ("best_fitness", "average_fitness", "mds", "ablation", "acr"):
         assert (report / f"{name}.md").stat().st_size > 0 and (report / f"{name}.csv").stat().st_size > 0

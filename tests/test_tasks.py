@@ -1,4 +1,6 @@
-"""Task-layer logic that needs no simulator: BidirectionalWalker-v0's goals (suite §4.23, §5)."""
+"""Task-layer logic that needs no simulator: BidirectionalWalker-v0's goals
+(docs/evogym.md#bidirectionalwalker-v0-goals)."""
+
 import jax
 import jax.numpy as jnp
 import numpy as np

@@ -15,6 +15,7 @@ State contract: a flax struct pytree of arrays whose shapes depend only on the c
 completed). `algo.init(key)` therefore also serves as the template an orbax checkpoint restores into.
 A method whose natural state is Python objects (NEAT genomes) stores them serialised in a fixed-capacity
 uint8 array. Single-task methods given several tasks run one independent search per task."""
+
 from __future__ import annotations
 
 import abc
@@ -52,6 +53,7 @@ class LoopConfig:
 
 def validate_common(config) -> None:
     from misco_jax.envs.tasks import TASKS
+
     if not config.tasks:
         raise ValueError("at least one task is needed")
     bad = [t for t in config.tasks if t not in TASKS]
@@ -177,16 +179,19 @@ def failed_members(fitness, controllers, metrics) -> np.ndarray:
     return bad
 
 
-def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *, mesh=None,
-                 progress=None) -> Evaluation:
+def ppo_evaluate(
+    task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *, mesh=None, progress=None
+) -> Evaluation:
     """Train one PPO controller per body (population PPO, every member seeded `ppo_seed`).
 
     With a mesh (axis 'bodies', sharding.body_mesh), the population trains as one slice per device
-    (`shard_map`): on a CPU with host devices that is how one process uses every core. Every member is independent: a body's result depends on its batch only through float32
+    (`shard_map`): on a CPU with host devices that is how one process uses every core. Every member is
+    independent: a body's result depends on its batch only through float32
     rounding of the vectorised network maths (tests/test_make_train.py measures it)."""
     import misco_jax
     from misco_jax.rl.controller import export_controller
     from misco_jax.rl.ppo import train as ppo_train
+
     bodies = np.asarray(bodies, np.int64)
     n = len(bodies)
     if n == 0:
@@ -201,8 +206,14 @@ def ppo_evaluate(task: str, bodies: np.ndarray, ppo: PPOConfig, ppo_seed: int, *
 
     def export(i: int) -> dict:
         member = env_params.replace(body=jax.tree.map(lambda x: np.asarray(x)[i], env_params.body))
-        return export_controller(env, member, jax.tree.map(lambda x: np.asarray(x)[i], controllers), bodies[i],
-                                 obs_clip=ppo.hyper.obs_clip, obs_eps=ppo.hyper.norm_eps)
+        return export_controller(
+            env,
+            member,
+            jax.tree.map(lambda x: np.asarray(x)[i], controllers),
+            bodies[i],
+            obs_clip=ppo.hyper.obs_clip,
+            obs_eps=ppo.hyper.norm_eps,
+        )
 
     return Evaluation(fitness, overflow, export, failed)
 
@@ -272,7 +283,12 @@ def run_generation(members, evaluate=ppo_evaluate, *, mesh=None, progress=None):
         state, info = algo.tell(state, props, fit)
         report = {"generation": generation, **info, "tasks": {}}
         for task, p in props.items():
-            report["tasks"][task] = {"bodies": p.bodies, "fitness": fit[task], "failed": ~np.isfinite(fit[task]),
-                                     **p.stats, **extras[m][task]}
+            report["tasks"][task] = {
+                "bodies": p.bodies,
+                "fitness": fit[task],
+                "failed": ~np.isfinite(fit[task]),
+                **p.stats,
+                **extras[m][task],
+            }
         out.append((state, report))
     return out

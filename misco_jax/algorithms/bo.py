@@ -1,6 +1,6 @@
 """The BO baseline as EvoGym's examples run it: a GP on one-hot bodies, Thompson-batch anchors, EI ascent.
 
-misco-reference.md section 6.2 (`examples/bo/{run,optimizer}.py`, EvoGym's GPyOpt fork), one
+docs/evogym.md#bo (`examples/bo/{run,optimizer}.py`, EvoGym's GPyOpt fork), one
 independent search per task:
 
 * space: 25 categorical voxels {0..4}, one-hot relaxed to 125 dims; the constraint is a valid body
@@ -41,6 +41,7 @@ Deviations, all for JAX (static shapes, one compiled program per config):
 
 Candidates are sampled on the host with numpy (seeded from the run's key) and checked for validity
 in one vectorised pass; the GP, the Thompson draw and the EI ascent run in one jitted program."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -83,8 +84,10 @@ class Config(LoopConfig):
             if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
         if self.n_candidates < self.n_anchors + self.pop_size:
-            raise ValueError(f"n_candidates must be at least (anchor_factor + 1) * pop_size = "
-                             f"{self.n_anchors + self.pop_size}, got {self.n_candidates}")
+            raise ValueError(
+                f"n_candidates must be at least (anchor_factor + 1) * pop_size = "
+                f"{self.n_anchors + self.pop_size}, got {self.n_candidates}"
+            )
         if not self.ei_jitter >= 0:
             raise ValueError(f"ei_jitter must be >= 0, got {self.ei_jitter}")
         for name in ("ei_lr", "gp_tol"):
@@ -187,7 +190,7 @@ class BOPrograms:
 
     def __init__(self, config: Config, max_traces: int | None = None):
         self.config = config
-        cap, n_cand, n_anchor = config.budget, config.n_candidates, config.n_anchors
+        n_cand, n_anchor = config.n_candidates, config.n_anchors
         n_rank = n_anchor + config.pop_size
         chunk = min(config.score_chunk, n_cand)
         n_chunks = -(-n_cand // chunk)
@@ -201,13 +204,17 @@ class BOPrograms:
         def fit_one(key, theta_prev, first, bodies, fitness, count):
             x, y, mask = data(bodies, fitness, count)
             start = jnp.where(first, gp.initial_theta(y, mask), theta_prev)
-            return gp.fit(key, start, x, y, mask, restarts=config.gp_restarts, max_iters=config.gp_max_iters,
-                          tol=config.gp_tol)
+            return gp.fit(
+                key, start, x, y, mask, restarts=config.gp_restarts, max_iters=config.gp_max_iters, tol=config.gp_tol
+            )
 
         def fit(keys, theta, first, bodies, fitness, count):
             # tasks side by side only off the CPU, where batched Cholesky kernels can deadlock (gp.py)
-            return gp.over_batch(lambda a: fit_one(a[0], a[1], first, *a[2:]), (keys, theta, bodies, fitness, count),
-                                 gp.batch_restarts_default())
+            return gp.over_batch(
+                lambda a: fit_one(a[0], a[1], first, *a[2:]),
+                (keys, theta, bodies, fitness, count),
+                gp.batch_restarts_default(),
+            )
 
         def propose(key, theta, bodies, fitness, count, candidates):
             x, y, mask = data(bodies, fitness, count)
@@ -255,8 +262,9 @@ class Algorithm(base.Algorithm):
     def init(self, key) -> BOState:
         t = len(self.config.tasks)
         theta = jnp.tile(gp.make_theta(1.0, 1.0, gp.NOISE_INIT_FACTOR)[None], (t, 1))
-        return BOState(pool=empty_pool(t, self.config.budget), theta=theta, key=jnp.asarray(key),
-                       generation=jnp.int32(0))
+        return BOState(
+            pool=empty_pool(t, self.config.budget), theta=theta, key=jnp.asarray(key), generation=jnp.int32(0)
+        )
 
     def ask(self, state: BOState):
         config, progs = self.config, self.programs()
@@ -276,18 +284,31 @@ class Algorithm(base.Algorithm):
                 continue
             candidates = sample_uniform_valid(rng, config.n_candidates, seen)
             order, rounded, ei_anchor, ei_opt = progs.propose(
-                k_draw, state.theta[t], state.pool.bodies[t], state.pool.fitness[t], state.pool.count[t],
-                jnp.asarray(candidates, jnp.int8))
+                k_draw,
+                state.theta[t],
+                state.pool.bodies[t],
+                state.pool.fitness[t],
+                state.pool.count[t],
+                jnp.asarray(candidates, jnp.int8),
+            )
             order = np.asarray(order)
-            bodies, preset, stats = select_batch(candidates[order[:config.n_anchors]], np.asarray(rounded),
-                                                 candidates[order[config.n_anchors:]], seen, n,
-                                                 recheck_constraint=config.recheck_constraint)
+            bodies, preset, stats = select_batch(
+                candidates[order[: config.n_anchors]],
+                np.asarray(rounded),
+                candidates[order[config.n_anchors :]],
+                seen,
+                n,
+                recheck_constraint=config.recheck_constraint,
+            )
             if len(bodies) < n:  # the ranked candidates ran out of new designs: fresh random ones
                 extra = sample_uniform_valid(rng, n - len(bodies), np.concatenate([seen, codes(bodies)]))
                 bodies = np.concatenate([bodies, extra])
                 preset = np.concatenate([preset, np.full(len(extra), np.nan)])
-            stats.update(from_random=n - sum(stats[k] for k in ("from_optimum", "from_anchor", "from_reserve")),
-                         ei_anchor_mean=float(np.mean(ei_anchor)), ei_optimum_mean=float(np.mean(ei_opt)))
+            stats.update(
+                from_random=n - sum(stats[k] for k in ("from_optimum", "from_anchor", "from_reserve")),
+                ei_anchor_mean=float(np.mean(ei_anchor)),
+                ei_optimum_mean=float(np.mean(ei_opt)),
+            )
             proposals[task] = Proposal(bodies, preset=preset, stats=stats)
         return state.replace(key=key), proposals
 
@@ -306,8 +327,18 @@ class Algorithm(base.Algorithm):
             theta, lml = progs.fit(keys, theta, jnp.asarray(generation == 0), pool.bodies, pool.fitness, pool.count)
             lml = [float(v) for v in np.asarray(lml)]
         variance, lengthscale, noise = (np.asarray(v) for v in gp.hyperparameters(theta))
-        info = {"gp": {task: {"variance": float(variance[t]), "lengthscale": float(lengthscale[t]),
-                              "noise": float(noise[t]), "log_marginal_likelihood": lml[t],
-                              "refit": bool(refit)} for t, task in enumerate(config.tasks)}}
-        return state.replace(pool=pool, theta=jnp.asarray(theta, jnp.float64), key=key,
-                             generation=jnp.int32(generation + 1)), info
+        info = {
+            "gp": {
+                task: {
+                    "variance": float(variance[t]),
+                    "lengthscale": float(lengthscale[t]),
+                    "noise": float(noise[t]),
+                    "log_marginal_likelihood": lml[t],
+                    "refit": bool(refit),
+                }
+                for t, task in enumerate(config.tasks)
+            }
+        }
+        return state.replace(
+            pool=pool, theta=jnp.asarray(theta, jnp.float64), key=key, generation=jnp.int32(generation + 1)
+        ), info

@@ -1,4 +1,5 @@
-"""CPPN-NEAT (EvoGym's examples/cppn_neat, misco-reference.md §6.3): neat-python evolves CPPNs that paint bodies.
+"""CPPN-NEAT (EvoGym's examples/cppn_neat, docs/evogym.md#cppn-neat): neat-python evolves CPPNs that
+paint bodies.
 
 A genome is a neat-python `DefaultGenome` (inputs x, y, d = keys -1, -2, -3; outputs empty, rigid, soft,
 horizontal, vertical = keys 0..4 = the material codes; one initial hidden node); its body is the per-voxel
@@ -36,6 +37,7 @@ Differences from the reference, all forced by or chosen for neat-python 2.0 (Evo
 * the reproduction's `ancestors` record (never read by neat) is not stored, to keep the state bounded;
 * Python's `random` is re-seeded from the run's key at every ask and tell (the fork used one stream seeded
   once), so the state needs no generator state of its own."""
+
 from __future__ import annotations
 
 import contextlib
@@ -58,7 +60,6 @@ from misco_jax.algorithms import base
 from misco_jax.algorithms.base import LoopConfig, Proposal, pool_hashes
 from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool
 from misco_jax.bodies import SHAPE, body_hash, is_valid
-
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,14 +168,19 @@ min_species_size        = {min_species_size}
 
 def neat_config(config: Config):
     """A fresh neat.Config for `config` (neat-python reads its config from a file only)."""
-    text = NEAT_CFG.format(pop_size=config.pop_size, compatibility_threshold=float(config.compatibility_threshold),
-                           max_stagnation=config.max_stagnation, min_species_size=config.min_species_size)
+    text = NEAT_CFG.format(
+        pop_size=config.pop_size,
+        compatibility_threshold=float(config.compatibility_threshold),
+        max_stagnation=config.max_stagnation,
+        min_species_size=config.min_species_size,
+    )
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "neat.cfg")
         with open(path, "w") as fh:
             fh.write(text)
-        return neat.Config(neat.DefaultGenome, neat.DefaultReproduction, neat.DefaultSpeciesSet,
-                           neat.DefaultStagnation, path)
+        return neat.Config(
+            neat.DefaultGenome, neat.DefaultReproduction, neat.DefaultSpeciesSet, neat.DefaultStagnation, path
+        )
 
 
 # ------------------------------------------------------------------------------------------- the CPPN
@@ -223,8 +229,9 @@ def cppn_outputs(genome, genome_config, shape=SHAPE) -> np.ndarray:
         if k not in values:
             node = genome.nodes[k]
             if node.activation != "sigmoid" or node.aggregation != "sum":
-                raise ValueError(f"node {k}: only sigmoid/sum nodes are supported, got {node.activation}/"
-                                 f"{node.aggregation}")
+                raise ValueError(
+                    f"node {k}: only sigmoid/sum nodes are supported, got {node.activation}/{node.aggregation}"
+                )
             conns = incoming[k]
             if not conns:
                 values[k] = np.full(n, node.bias, np.float32)
@@ -291,9 +298,12 @@ def _gene_fields(gene) -> dict:
 
 
 def _encode_genome(g) -> dict:
-    return {"key": g.key, "fitness": g.fitness,
-            "nodes": [_gene_fields(n) for n in g.nodes.values()],
-            "connections": [_gene_fields(c) for c in g.connections.values()]}
+    return {
+        "key": g.key,
+        "fitness": g.fitness,
+        "nodes": [_gene_fields(n) for n in g.nodes.values()],
+        "connections": [_gene_fields(c) for c in g.connections.values()],
+    }
 
 
 def _decode_genome(d: dict, genome_type, genome_config):
@@ -320,10 +330,19 @@ def encode_run(run: NeatRun, genome_config) -> dict:
     genomes = dict(run.population)
     for sp in run.species.species.values():
         genomes.update(sp.members)
-    species = [{"key": sp.key, "created": sp.created, "last_improved": sp.last_improved,
-                "representative": None if sp.representative is None else _encode_genome(sp.representative),
-                "members": list(sp.members), "fitness": sp.fitness, "adjusted_fitness": sp.adjusted_fitness,
-                "fitness_history": list(sp.fitness_history)} for sp in run.species.species.values()]
+    species = [
+        {
+            "key": sp.key,
+            "created": sp.created,
+            "last_improved": sp.last_improved,
+            "representative": None if sp.representative is None else _encode_genome(sp.representative),
+            "members": list(sp.members),
+            "fitness": sp.fitness,
+            "adjusted_fitness": sp.adjusted_fitness,
+            "fitness_history": list(sp.fitness_history),
+        }
+        for sp in run.species.species.values()
+    ]
     tracker = run.reproduction.innovation_tracker
     next_species = next(run.species.indexer)
     run.species.indexer = itertools.count(next_species)
@@ -333,14 +352,20 @@ def encode_run(run: NeatRun, genome_config) -> dict:
     node_next = None if indexer is None else next(indexer)
     if indexer is not None:
         genome_config.node_indexer = itertools.count(node_next)
-    return {"format": STATE_FORMAT,
-            "genomes": [_encode_genome(g) for g in genomes.values()],
-            "population": list(run.population),
-            "species": species,
-            "genome_to_species": [[gid, sid] for gid, sid in run.species.genome_to_species.items()],
-            "next_species": next_species, "next_genome": next_genome, "next_node": node_next,
-            "innovation": {"global_counter": tracker.global_counter,
-                           "generation": [[*k, v] for k, v in tracker.generation_innovations.items()]}}
+    return {
+        "format": STATE_FORMAT,
+        "genomes": [_encode_genome(g) for g in genomes.values()],
+        "population": list(run.population),
+        "species": species,
+        "genome_to_species": [[gid, sid] for gid, sid in run.species.genome_to_species.items()],
+        "next_species": next_species,
+        "next_genome": next_genome,
+        "next_node": node_next,
+        "innovation": {
+            "global_counter": tracker.global_counter,
+            "generation": [[*k, v] for k, v in tracker.generation_innovations.items()],
+        },
+    }
 
 
 def decode_run(data: dict, neat_cfg) -> NeatRun:
@@ -348,8 +373,10 @@ def decode_run(data: dict, neat_cfg) -> NeatRun:
     indexer and innovation tracker, as neat-python's own Population keeps them."""
     if not isinstance(data, dict) or data.get("format") != STATE_FORMAT:
         found = data.get("format") if isinstance(data, dict) else type(data).__name__
-        raise ValueError(f"CPPN-NEAT state of format {found!r}; this version reads format {STATE_FORMAT} "
-                         "(a checkpoint written by another version cannot be resumed)")
+        raise ValueError(
+            f"CPPN-NEAT state of format {found!r}; this version reads format {STATE_FORMAT} "
+            "(a checkpoint written by another version cannot be resumed)"
+        )
     gc = neat_cfg.genome_config
     genomes = {d["key"]: _decode_genome(d, neat_cfg.genome_type, gc) for d in data["genomes"]}
     reporters = ReporterSet()
@@ -383,20 +410,23 @@ def decode_run(data: dict, neat_cfg) -> NeatRun:
 def _pack(run: NeatRun, genome_config, capacity: int) -> tuple[np.ndarray, int]:
     blob = json.dumps(encode_run(run, genome_config), separators=(",", ":")).encode()
     if len(blob) > capacity:
-        raise ValueError(f"the NEAT state is {len(blob)} bytes of JSON, over state_bytes = {capacity}; "
-                         "raise Config.state_bytes")
+        raise ValueError(
+            f"the NEAT state is {len(blob)} bytes of JSON, over state_bytes = {capacity}; raise Config.state_bytes"
+        )
     out = np.zeros(capacity, np.uint8)
-    out[:len(blob)] = np.frombuffer(blob, np.uint8)
+    out[: len(blob)] = np.frombuffer(blob, np.uint8)
     return out, len(blob)
 
 
 def _unpack(data, length, neat_cfg) -> NeatRun:
-    raw = np.asarray(data[:int(length)], np.uint8).tobytes()
+    raw = np.asarray(data[: int(length)], np.uint8).tobytes()
     try:
         decoded = json.loads(raw.decode())
     except (UnicodeDecodeError, ValueError):
-        raise ValueError("the CPPN-NEAT state is not JSON: a checkpoint written before format "
-                         f"{STATE_FORMAT} (a pickle) or a corrupt one; it cannot be resumed") from None
+        raise ValueError(
+            "the CPPN-NEAT state is not JSON: a checkpoint written before format "
+            f"{STATE_FORMAT} (a pickle) or a corrupt one; it cannot be resumed"
+        ) from None
     return decode_run(decoded, neat_cfg)
 
 
@@ -448,13 +478,14 @@ def constrain(run: NeatRun, neat_cfg, seen: set, max_new: int) -> tuple[list, di
     from_offspring, fresh = len(kept), 0
     while len(kept) < pop_size:
         if fresh >= max_new:
-            raise RuntimeError(f"CPPN-NEAT: {fresh} fresh random genomes gave only {len(kept) - from_offspring} "
-                               f"valid new bodies (needed {pop_size - from_offspring}); raise max_new_genomes")
+            raise RuntimeError(
+                f"CPPN-NEAT: {fresh} fresh random genomes gave only {len(kept) - from_offspring} "
+                f"valid new bodies (needed {pop_size - from_offspring}); raise max_new_genomes"
+            )
         n = min(pop_size - len(kept), max_new - fresh)
         fresh += n
         check(run.reproduction.create_new(neat_cfg.genome_type, gc, n).items())
-    return kept, {"from_offspring": from_offspring, "fresh_genomes": fresh,
-                  "from_fresh": pop_size - from_offspring}
+    return kept, {"from_offspring": from_offspring, "fresh_genomes": fresh, "from_fresh": pop_size - from_offspring}
 
 
 # ------------------------------------------------------------------------------------------- algorithm
@@ -481,9 +512,13 @@ class Algorithm(base.Algorithm):
             blob, n = _pack(run, neat_cfg.genome_config, config.state_bytes)
             blobs.append(blob)
             lengths.append(n)
-        return NeatState(neat=jnp.asarray(np.stack(blobs)), neat_len=jnp.asarray(lengths, jnp.int32),
-                         pool=empty_pool(len(config.tasks), config.budget, SHAPE), key=key,
-                         generation=jnp.int32(0))
+        return NeatState(
+            neat=jnp.asarray(np.stack(blobs)),
+            neat_len=jnp.asarray(lengths, jnp.int32),
+            pool=empty_pool(len(config.tasks), config.budget, SHAPE),
+            key=key,
+            generation=jnp.int32(0),
+        )
 
     def _replace_blobs(self, state, blobs):
         data, lengths = np.array(state.neat), np.array(state.neat_len)
@@ -522,13 +557,17 @@ class Algorithm(base.Algorithm):
             run = _unpack(data[t], lengths[t], neat_cfg)
             bodies, fit = np.asarray(proposals[task].bodies), np.asarray(fitness[task], np.float64)
             genomes = list(run.population.values())
-            if len(genomes) != len(bodies) or len(fit) != len(bodies) or any(
-                    not np.array_equal(genome_body(g, gc), b) for g, b in zip(genomes, bodies)):
-                raise ValueError(f"tell({task}): the bodies and fitness must be those ask proposed from this state, "
-                                 "in order")
+            if (
+                len(genomes) != len(bodies)
+                or len(fit) != len(bodies)
+                or any(not np.array_equal(genome_body(g, gc), b) for g, b in zip(genomes, bodies))
+            ):
+                raise ValueError(
+                    f"tell({task}): the bodies and fitness must be those ask proposed from this state, in order"
+                )
             # neat-python needs a number: a failed training (NaN) gets one below every real fitness of the
             # pool, so it ranks last in selection, elitism and stagnation; pool and log keep the NaN
-            real = np.concatenate([np.asarray(pool.fitness[t, :int(pool.count[t])]), fit])
+            real = np.concatenate([np.asarray(pool.fitness[t, : int(pool.count[t])]), fit])
             real = real[np.isfinite(real)]
             floor = float(real.min()) - 1.0 if real.size else -1.0
             for g, f in zip(genomes, fit):

@@ -1,4 +1,4 @@
-"""The model-based EDA loop MISCO and MorphVAE share (misco-reference.md section 6.4: the authors'
+"""The model-based EDA loop MISCO and MorphVAE share (docs/evogym.md#morphvae: the authors'
 `MorphVAE.py` is `MISCO_A.py` almost line for line), parameterised by the model.
 
 * propose: per task, batches of `pop_size` model samples until `pop_size` valid bodies, unique within the
@@ -12,6 +12,7 @@
 A config says which model (`model()`: the model module and its config) and which selection rule
 (`elites`, `max_elites`, `paper_selection`); without a VAE (`uses_vae` False, MISCO's ablation) the model is
 one multinomial per task (`models.umda`)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -31,7 +32,7 @@ GROUPS = {
     "g1": ("Walker-v0", "Climber-v0", "DownStepper-v0"),
     "g2": ("Carrier-v0", "Pusher-v0", "Catcher-v0"),
     "g3": ("Flipper-v0", "Jumper-v0", "Balancer-v0"),
-    # the authors' code leaves G4 ambiguous (misco-reference.md §2.2); this is its most frequent list
+    # the authors' code leaves G4 ambiguous (docs/evogym.md#task-groups); this is its most frequent list
     "g4": ("PlatformJumper-v0", "GapJumper-v0", "Traverser-v0"),
     # the substitute g3 of earlier versions (before Balancer-v0 existed), kept so their runs can be repeated
     "g3-platform": ("Flipper-v0", "Jumper-v0", "PlatformJumper-v0"),
@@ -83,8 +84,9 @@ class EDAConfig(LoopConfig):
         g, big_g = generation, self.generations
         if big_g == 1:
             return self.vae_updates_high
-        return int((big_g - g - 1) / (big_g - 1) * (self.vae_updates_low - self.vae_updates_high)
-                   + self.vae_updates_high)
+        return int(
+            (big_g - g - 1) / (big_g - 1) * (self.vae_updates_low - self.vae_updates_high) + self.vae_updates_high
+        )
 
 
 @struct.dataclass
@@ -118,10 +120,19 @@ class EDAPrograms:
 
         def select(key, pool: Pool):
             keys = jax.random.split(key, n_tasks)
-            idx, mask = jax.vmap(lambda k, f, c: ab_select(
-                k, f, c, max_batch=config.max_batch, slots=config.batch_slots, max_elites=config.max_elites,
-                elites=config.elites, tau=config.tau, paper_alpha=config.paper_selection))(
-                keys, pool.fitness, pool.count)
+            idx, mask = jax.vmap(
+                lambda k, f, c: ab_select(
+                    k,
+                    f,
+                    c,
+                    max_batch=config.max_batch,
+                    slots=config.batch_slots,
+                    max_elites=config.max_elites,
+                    elites=config.elites,
+                    tau=config.tau,
+                    paper_alpha=config.paper_selection,
+                )
+            )(keys, pool.fitness, pool.count)
             bodies = jnp.take_along_axis(pool.bodies, idx[:, :, None, None], axis=1)
             return bodies, mask
 
@@ -136,12 +147,19 @@ class EDAPrograms:
                 bodies, mask = select(k_sel, pool)
                 fresh = self.optimizer.init(params)
                 opt_state = jax.tree.map(lambda f, o: jnp.where(reset_adam, f, o), fresh, opt_state)
-                params, opt_state, loss = vae_step(params, opt_state, k_loss, bodies.reshape((-1,) + bodies.shape[2:]),
-                                                   task_ids, mask.reshape(-1).astype(jnp.float32))
+                params, opt_state, loss = vae_step(
+                    params,
+                    opt_state,
+                    k_loss,
+                    bodies.reshape((-1,) + bodies.shape[2:]),
+                    task_ids,
+                    mask.reshape(-1).astype(jnp.float32),
+                )
                 return params, opt_state, key, total + loss
 
-            params, opt_state, _, total = jax.lax.fori_loop(0, n_updates, one,
-                                                            (params, opt_state, key, jnp.zeros((), jnp.float32)))
+            params, opt_state, _, total = jax.lax.fori_loop(
+                0, n_updates, one, (params, opt_state, key, jnp.zeros((), jnp.float32))
+            )
             return params, opt_state, total / jnp.maximum(n_updates, 1)
 
         if config.uses_vae:
@@ -181,8 +199,12 @@ class ModelEDA(Algorithm):
         proposals = {}
         for t, task in enumerate(config.tasks):
             k_task = jax.random.fold_in(k_propose, t)
-            bodies, stats = propose(lambda i: progs.sample(state.params, jax.random.fold_in(k_task, i), t),
-                                    config.pop_size, numpy_rng(k_task), max_draws=config.max_draws)
+            bodies, stats = propose(
+                lambda i: progs.sample(state.params, jax.random.fold_in(k_task, i), t),
+                config.pop_size,
+                numpy_rng(k_task),
+                max_draws=config.max_draws,
+            )
             proposals[task] = Proposal(bodies, stats=stats)
         return state, proposals
 
@@ -195,8 +217,10 @@ class ModelEDA(Algorithm):
             pool = add_to_pool(pool, t, proposals[task].bodies, fitness[task], generation)
         n_updates = config.vae_updates(generation)
         reset = bool(config.reset_adam_gen0 and generation == 0)
-        params, opt_state, loss = progs.update(state.params, state.opt_state, k_update, pool, jnp.int32(n_updates),
-                                               jnp.asarray(reset))
-        new_state = state.replace(params=params, opt_state=opt_state, pool=pool, key=key,
-                                  generation=jnp.int32(generation + 1))
+        params, opt_state, loss = progs.update(
+            state.params, state.opt_state, k_update, pool, jnp.int32(n_updates), jnp.asarray(reset)
+        )
+        new_state = state.replace(
+            params=params, opt_state=opt_state, pool=pool, key=key, generation=jnp.int32(generation + 1)
+        )
         return new_state, {"model_updates": n_updates, "model_loss": float(loss)}

@@ -1,6 +1,6 @@
 """The GA baseline as EvoGym's examples run it: mutation only, a survivor share falling from 60 % to 2 bodies.
 
-misco-reference.md section 6.1 (`examples/ga/run.py`, `examples/utils/algo_utils.py`):
+docs/evogym.md#ga (`examples/ga/run.py`, `examples/utils/algo_utils.py`):
 
 * generation 0: `pop_size` bodies from EvoGym's `sample_robot`, new across the run;
 * after each generation the population (survivors plus new children) is ranked by fitness and the top
@@ -15,6 +15,7 @@ misco-reference.md section 6.1 (`examples/ga/run.py`, `examples/utils/algo_utils
 The paper's "mutation and crossover" wording does not match this code; the code is reproduced. EvoGym
 can loop forever when no new child can be found; here the search for one child is bounded
 (`max_child_tries`) and then falls back to `sample_robot`."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -29,6 +30,7 @@ from misco_jax.algorithms import base
 from misco_jax.algorithms.base import LoopConfig, Proposal, numpy_rng, pool_hashes
 from misco_jax.algorithms.pool import Pool, add_to_pool, empty_pool, rank_order
 from misco_jax.bodies import SHAPE, draw_unique, mutate, sample_robot
+
 
 @dataclasses.dataclass(frozen=True)
 class Config(LoopConfig):
@@ -76,8 +78,13 @@ class Algorithm(base.Algorithm):
 
     def init(self, key) -> GAState:
         t, pop = len(self.config.tasks), self.config.pop_size
-        return GAState(pool=empty_pool(t, self.config.budget), survivors=jnp.zeros((t, pop), jnp.int32),
-                       n_survivors=jnp.zeros(t, jnp.int32), key=jnp.asarray(key), generation=jnp.int32(0))
+        return GAState(
+            pool=empty_pool(t, self.config.budget),
+            survivors=jnp.zeros((t, pop), jnp.int32),
+            n_survivors=jnp.zeros(t, jnp.int32),
+            key=jnp.asarray(key),
+            generation=jnp.int32(0),
+        )
 
     def ask(self, state: GAState):
         config = self.config
@@ -93,7 +100,7 @@ class Algorithm(base.Algorithm):
                 bodies = draw_unique(lambda: sample_robot(rng), min(config.pop_size, config.budget), seen)
                 proposals[task] = Proposal(bodies, stats={"initial_random": len(bodies)})  # by design, not a fallback
                 continue
-            parents = np.asarray(state.pool.bodies[t])[np.asarray(state.survivors[t, :int(state.n_survivors[t])])]
+            parents = np.asarray(state.pool.bodies[t])[np.asarray(state.survivors[t, : int(state.n_survivors[t])])]
             n_children = min(config.pop_size - len(parents), config.budget - count)
             children, fallback = self._children(parents, n_children, seen, rng)
             proposals[task] = Proposal(children, stats={"survivors": len(parents), "from_random": fallback})
@@ -101,6 +108,7 @@ class Algorithm(base.Algorithm):
 
     def _children(self, parents, n_children, seen, rng):
         config, children, fallback = self.config, [], 0
+
         def child():
             return mutate(parents[rng.integers(len(parents))], rng, config.mutation_rate, config.mutation_attempts)
 
@@ -122,12 +130,16 @@ class Algorithm(base.Algorithm):
             pool = add_to_pool(pool, t, proposals[task].bodies, fitness[task], generation)
             count = int(pool.count[t])
             # survivors first, then this generation's children, ranked stably as Python's sorted() does
-            population = np.concatenate([survivors[t, :n_surv[t]], np.arange(start, count)])
+            population = np.concatenate([survivors[t, : n_surv[t]], np.arange(start, count)])
             fit = np.asarray(pool.fitness[t])[population]
             ranked = population[rank_order(fit)]
             n_real = int(np.isfinite(fit).sum())  # a failed training survives only if nothing real is left
             k = min(num_survivors(count, config), n_real if n_real else len(ranked))
             survivors[t, :k], n_surv[t] = ranked[:k], k
-        new = state.replace(pool=pool, survivors=jnp.asarray(survivors, jnp.int32),
-                            n_survivors=jnp.asarray(n_surv, jnp.int32), generation=jnp.int32(generation + 1))
+        new = state.replace(
+            pool=pool,
+            survivors=jnp.asarray(survivors, jnp.int32),
+            n_survivors=jnp.asarray(n_surv, jnp.int32),
+            generation=jnp.int32(generation + 1),
+        )
         return new, {"survivors": {task: int(n) for task, n in zip(config.tasks, n_surv)}}

@@ -3,7 +3,7 @@
 `init(key, config) -> state` and `step(state, config) -> (state, report)` per generation, with the
 state a pytree (model parameters, optimiser state, morphology-fitness pool, key, generation), so it
 checkpoints as one object and a resumed run continues exactly. Behaviour follows the authors' code
-(misco-reference.md sections 1.6, 2 and 4); the paper's readings are flags:
+(docs/evogym.md, "MISCO code"); the paper's readings are flags:
 
 * propose: per task, draw batches of `pop_size` bodies from the model until `pop_size` valid bodies,
   unique within the generation, are found or `max_draws` (400) were drawn; the rest come from
@@ -20,6 +20,7 @@ checkpoints as one object and a resumed run continues exactly. Behaviour follows
 
 The loop itself (proposals, pool, programs, update) is `algorithms.eda`'s, shared with MorphVAE; this
 module adds MISCO's model (MEC-VAE), its selection rule and its ablations."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -32,8 +33,13 @@ from misco_jax.algorithms.eda import EDAConfig, EDAState, ModelEDA, programs_for
 from misco_jax.algorithms.pool import empty_pool
 from misco_jax.models import mecvae, umda
 
-_ABLATIONS = {"": {}, "-no-nca": {"variant": "no_nca"}, "-attention": {"variant": "attention"},
-              "-no-condition": {"condition_encoder": False}, "-no-vae": None}
+_ABLATIONS = {
+    "": {},
+    "-no-nca": {"variant": "no_nca"},
+    "-attention": {"variant": "attention"},
+    "-no-condition": {"condition_encoder": False},
+    "-no-vae": None,
+}
 ALGOS = {f"misco-{v}{suffix}": (v, model) for v in ("a", "b") for suffix, model in _ABLATIONS.items()}
 
 
@@ -75,8 +81,9 @@ class MiscoConfig(EDAConfig):
 
     def model_config(self) -> mecvae.MECVAEConfig:
         overrides = ALGOS[self.algo][1] or {}
-        return mecvae.MECVAEConfig(num_tasks=len(self.tasks), nca_update=self.nca_update,
-                                   attention_mask=self.attention_mask, **overrides)
+        return mecvae.MECVAEConfig(
+            num_tasks=len(self.tasks), nca_update=self.nca_update, attention_mask=self.attention_mask, **overrides
+        )
 
 
 MiscoState = EDAState  # params: MEC-VAE parameters, or per-task multinomials (T, 5, 5, 5) without VAE
@@ -90,8 +97,13 @@ def init(key, config: MiscoConfig) -> MiscoState:
     else:
         params = jnp.stack([umda.uniform_probs() for _ in config.tasks])
         opt_state = jnp.zeros(())
-    return MiscoState(params=params, opt_state=opt_state, pool=empty_pool(len(config.tasks), config.pool_capacity),
-                      key=key, generation=jnp.int32(0))
+    return MiscoState(
+        params=params,
+        opt_state=opt_state,
+        pool=empty_pool(len(config.tasks), config.pool_capacity),
+        key=key,
+        generation=jnp.int32(0),
+    )
 
 
 class MiscoAlgorithm(ModelEDA):

@@ -1,6 +1,6 @@
 """The MorphVAE baseline: MISCO's EDA loop around the plain task-conditioned VAE of misco_jax.models.morphvae.
 
-The loop is MISCO's (misco-reference.md section 6.4: `MISCO_A.py` is almost line for line `MorphVAE.py`):
+The loop is MISCO's (docs/evogym.md#morphvae: `MISCO_A.py` is almost line for line `MorphVAE.py`):
 one program, `misco_jax.algorithms.eda`, serves both, with this module's model and MISCO-B's selection:
 
 * multi-task: one model for all of `config.tasks`, conditioned on the task through its embedding;
@@ -8,15 +8,17 @@ one program, `misco_jax.algorithms.eda`, serves both, with this module's model a
   generation, or `max_draws` (400) were drawn; EvoGym's sampler fills any shortfall (the published
   script's final loop is unbounded);
 * keep: every evaluated body joins its task's pool;
-* update: n(g) = int((G-g-1)/(G-1) * (low - high) + high) Adam steps (50 -> 250; eda.EDAConfig.vae_updates), Adam 1e-4, betas (0.95, 0.999), each on a fresh batch per task of
+* update: n(g) = int((G-g-1)/(G-1) * (low - high) + high) Adam steps (50 -> 250;
+  eda.EDAConfig.vae_updates), Adam 1e-4, betas (0.95, 0.999), each on a fresh batch per task of
   n = min(floor(0.5 |P|), 50) draws with replacement from softmax(1.5 f) over the whole pool (MISCO-B's
   rule: `ab_select` without elites). Adam's state is reset before every step of generation 0, as the code
   re-creates its optimiser there (`reset_adam_gen0=False` turns that off);
 * the exploration/exploitation re-balancing (sim_thr, explore_rate) is off as shipped and not built.
 
 Deviations: the task embedding takes `len(tasks)` inputs (the script hard-codes 3 and so breaks with its
-own 6-task list; the reference recommends the 3-task groups); the model is seeded from the run's key
-(the script never seeds torch in the main process)."""
+own 6-task list; it is run on the 3-task groups, docs/evogym.md#task-groups); the model is seeded from
+the run's key (the script never seeds torch in the main process)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -37,7 +39,7 @@ PRESET_OVERRIDES = {"tiny": {"vae_updates_low": 2, "vae_updates_high": 4, "max_d
 @dataclasses.dataclass(frozen=True)
 class Config(EDAConfig):
     """MorphVAE's loop settings (eda.EDAConfig's, with no elites); the defaults are the published
-    script's (reference section 6.4)."""
+    script's (docs/evogym.md#morphvae)."""
 
     tasks: tuple = GROUPS["g1"]
     algo: str = NAME
@@ -64,5 +66,10 @@ class Algorithm(ModelEDA):
         config, progs = self.config, self.programs()
         key, k_model = jax.random.split(jnp.asarray(key))
         params = progs.init_params(k_model)
-        return State(params=params, opt_state=progs.optimizer.init(params),
-                     pool=empty_pool(len(config.tasks), config.budget), key=key, generation=jnp.int32(0))
+        return State(
+            params=params,
+            opt_state=progs.optimizer.init(params),
+            pool=empty_pool(len(config.tasks), config.budget),
+            key=key,
+            generation=jnp.int32(0),
+        )

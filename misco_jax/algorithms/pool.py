@@ -1,4 +1,5 @@
 """The morphology-fitness pool (fixed capacity, masked) and MISCO's A-B balancing of training batches."""
+
 from __future__ import annotations
 
 import jax
@@ -46,10 +47,12 @@ def rank_order(fitness, real=None):
 
 @with_x64
 def empty_pool(num_tasks: int, capacity: int, shape=SHAPE) -> Pool:
-    return Pool(bodies=jnp.zeros((num_tasks, capacity) + tuple(shape), jnp.int8),
-                fitness=jnp.zeros((num_tasks, capacity), jnp.float64),
-                generation=jnp.full((num_tasks, capacity), -1, jnp.int32),
-                count=jnp.zeros(num_tasks, jnp.int32))
+    return Pool(
+        bodies=jnp.zeros((num_tasks, capacity) + tuple(shape), jnp.int8),
+        fitness=jnp.zeros((num_tasks, capacity), jnp.float64),
+        generation=jnp.full((num_tasks, capacity), -1, jnp.int32),
+        count=jnp.zeros(num_tasks, jnp.int32),
+    )
 
 
 @with_x64
@@ -65,7 +68,8 @@ def add_to_pool(pool: Pool, task: int, bodies: np.ndarray, fitness: np.ndarray, 
         bodies=pool.bodies.at[task, sl].set(jnp.asarray(np.asarray(bodies), jnp.int8)),
         fitness=pool.fitness.at[task, sl].set(jnp.asarray(fitness, jnp.float64)),
         generation=pool.generation.at[task, sl].set(generation),
-        count=pool.count.at[task].add(n))
+        count=pool.count.at[task].add(n),
+    )
 
 
 def batch_sizes(pool_size, max_batch: int, max_elites: int, elites: bool):
@@ -82,8 +86,9 @@ def batch_slots(max_batch: int, pool_capacity: int) -> int:
 
 
 @with_x64
-def ab_select(key, fitness, count, *, max_batch: int, max_elites: int, elites, tau, paper_alpha,
-              slots: int | None = None):
+def ab_select(
+    key, fitness, count, *, max_batch: int, max_elites: int, elites, tau, paper_alpha, slots: int | None = None
+):
     """Indices (slots,) into one task's pool and their mask, as MISCO's code draws a training batch.
 
     Code (default): the nA fittest bodies (A part), then n - nA draws with replacement from the whole

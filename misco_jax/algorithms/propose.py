@@ -1,4 +1,5 @@
 """Proposing a generation: draws from a model until enough valid, unique bodies, with a bounded fallback."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -6,8 +7,9 @@ import numpy as np
 from misco_jax.bodies import SHAPE, body_hash, draw_unique, is_valid, sample_robot
 
 
-def propose(draw, count: int, rng: np.random.Generator, *, max_draws: int = 400, seen=None,
-            shape=SHAPE) -> tuple[np.ndarray, dict]:
+def propose(
+    draw, count: int, rng: np.random.Generator, *, max_draws: int = 400, seen=None, shape=SHAPE
+) -> tuple[np.ndarray, dict]:
     """Up to `count` valid bodies, unique among themselves (and not in `seen`, if given).
 
     draw(i) returns the i-th batch of candidate bodies (B, H, W) from the model. Batches are drawn
@@ -32,6 +34,10 @@ def propose(draw, count: int, rng: np.random.Generator, *, max_draws: int = 400,
     from_model = len(accepted)
     # EvoGym's random sampler fills the shortfall (valid and unique too)
     accepted.extend(draw_unique(lambda: sample_robot(rng, shape), count - from_model, hashes, shape=shape))
-    stats = {"drawn": drawn, "from_model": from_model, "from_random": count - from_model,
-             "accepted_fraction": from_model / max(drawn, 1)}
+    stats = {
+        "drawn": drawn,
+        "from_model": from_model,
+        "from_random": count - from_model,
+        "accepted_fraction": from_model / max(drawn, 1),
+    }
     return np.stack(accepted), stats

@@ -1,4 +1,5 @@
 """Every `--algo` name and the module that implements it, imported only when the algorithm is used."""
+
 from __future__ import annotations
 
 import dataclasses

@@ -1,10 +1,10 @@
 """The RoboGAN baseline as we re-implement it: a GAN trained towards the fittest designs, plus one GA step a generation.
 
 APPROXIMATION, our own reading. RoboGAN (Hu et al., ICRA 2022) has no public code, and the MISCO
-authors' soft-robot re-implementation is not in their repo (misco-reference.md section 6.5: each
+authors' soft-robot re-implementation is not in their repo (docs/evogym.md#robogan: each
 generation a GAN generates robots, GA steps turn them into positives, the GAN is trained towards the
 positives; the number of GA steps, the accounting, the networks, the loss and the handling of discrete
-outputs are unknown). This module follows the reference's suggested minimal re-implementation; results
+outputs are unknown). This module is a minimal re-implementation of our own; results
 must be reported as an approximation. Our choices:
 
 * single-task: one GAN per task; several tasks run independent searches inside one state (leading task
@@ -24,7 +24,7 @@ must be reported as an approximation. Our choices:
 * GAN training: `gan_updates` (200) updates after each generation's evaluation, each one discriminator
   and one generator step on `batch_size` (64) positives drawn uniformly with replacement from the elite
   set and as many fresh generator samples;
-* GA step: EvoGym's GA mutation (`examples/utils/algo_utils.py` mutate, reference section 6.1; the GA
+* GA step: EvoGym's GA mutation (`examples/utils/algo_utils.py` mutate, docs/evogym.md#ga; the GA
   baseline's `misco_jax.bodies.mutate`): copy a parent drawn uniformly from the elite set; each
   voxel mutates with probability 0.1 to a material from the sampler prior (3/7 empty, 1/7 each other);
   repeat on the same child, up to 50 times, until it is valid; keep it only if it has never been
@@ -35,6 +35,7 @@ must be reported as an approximation. Our choices:
 
 A trained generator can collapse onto the elite designs, which are already evaluated and so rejected;
 `propose` then fills from EvoGym's sampler, and the proposal stats (`from_random`) show how often."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -106,8 +107,13 @@ class Config(base.LoopConfig):
         return math.floor(self.mutated_fraction * self.pop_size)
 
     def gan_config(self) -> gan.GANConfig:
-        return gan.GANConfig(noise_dim=self.noise_dim, gumbel_tau=self.gumbel_tau, learning_rate=self.gan_lr,
-                             b1=self.gan_b1, b2=self.gan_b2)
+        return gan.GANConfig(
+            noise_dim=self.noise_dim,
+            gumbel_tau=self.gumbel_tau,
+            learning_rate=self.gan_lr,
+            b1=self.gan_b1,
+            b2=self.gan_b2,
+        )
 
 
 @struct.dataclass
@@ -162,14 +168,16 @@ class Programs:
 
             zero = jnp.zeros((), jnp.float32)
             params, opt_state, _, d_total, g_total = jax.lax.fori_loop(
-                0, n_updates, one, (params, opt_state, key, zero, zero))
+                0, n_updates, one, (params, opt_state, key, zero, zero)
+            )
             n = jnp.maximum(n_updates, 1)
             return params, opt_state, d_total / n, g_total / n
 
         def update(params, opt_state, key, pool: Pool, n_updates):
             keys = jax.random.split(key, n_tasks)
             return jax.vmap(train_one, in_axes=(0, 0, 0, 0, 0, 0, None))(
-                params, opt_state, keys, pool.bodies, pool.fitness, pool.count, n_updates)
+                params, opt_state, keys, pool.bodies, pool.fitness, pool.count, n_updates
+            )
 
         self.init = tracing.jit(init, max_traces)
         self.sample = tracing.jit(sample, max_traces)
@@ -181,12 +189,26 @@ programs_for = functools.cache(Programs)
 
 
 # ------------------------------------------------------------------------------------------- the GA step
-def ga_children(parents: np.ndarray, count: int, rng: np.random.Generator, seen: set, *, rate: float = 0.1,
-                attempts: int = 50, max_tries: int = 1000) -> np.ndarray:
+def ga_children(
+    parents: np.ndarray,
+    count: int,
+    rng: np.random.Generator,
+    seen: set,
+    *,
+    rate: float = 0.1,
+    attempts: int = 50,
+    max_tries: int = 1000,
+) -> np.ndarray:
     """Up to `count` new mutated children (n, 5, 5) of parents drawn uniformly from `parents`; hashes not
     in `seen` (which gains them). At most `max_tries` parents are tried, so a crowded elite cannot hang."""
-    return draw_unique(lambda: mutate(parents[rng.integers(len(parents))], rng, rate, attempts), count, seen,
-                       max_tries=max_tries, exhausted="stop", shape=parents.shape[1:])
+    return draw_unique(
+        lambda: mutate(parents[rng.integers(len(parents))], rng, rate, attempts),
+        count,
+        seen,
+        max_tries=max_tries,
+        exhausted="stop",
+        shape=parents.shape[1:],
+    )
 
 
 # ------------------------------------------------------------------------------------------- the contract
@@ -200,10 +222,15 @@ class Algorithm(base.Algorithm):
         key, k_model = jax.random.split(jnp.asarray(key))
         params, opt_state = progs.init(k_model)
         n_tasks = len(config.tasks)
-        return State(params=params, opt_state=opt_state,
-                     pending=jnp.zeros((n_tasks, config.pop_size) + SHAPE, jnp.int8),
-                     pending_count=jnp.zeros(n_tasks, jnp.int32),
-                     pool=empty_pool(n_tasks, config.budget), key=key, generation=jnp.int32(0))
+        return State(
+            params=params,
+            opt_state=opt_state,
+            pending=jnp.zeros((n_tasks, config.pop_size) + SHAPE, jnp.int8),
+            pending_count=jnp.zeros(n_tasks, jnp.int32),
+            pool=empty_pool(n_tasks, config.budget),
+            key=key,
+            generation=jnp.int32(0),
+        )
 
     def ask(self, state: State):
         config, progs = self.config, self.programs()
@@ -212,11 +239,16 @@ class Algorithm(base.Algorithm):
         proposals = {}
         for t, task in enumerate(config.tasks):
             k_task = jax.random.fold_in(k_propose, t)
-            children = pending[t, :int(counts[t])]
+            children = pending[t, : int(counts[t])]
             seen = pool_hashes(state.pool, t) | {body_hash(b) for b in children}
             need = config.pop_size - len(children)
-            generated, stats = propose(lambda i: progs.sample(state.params, jax.random.fold_in(k_task, i), t),
-                                       need, numpy_rng(k_task), max_draws=config.max_draws, seen=seen)
+            generated, stats = propose(
+                lambda i: progs.sample(state.params, jax.random.fold_in(k_task, i), t),
+                need,
+                numpy_rng(k_task),
+                max_draws=config.max_draws,
+                seen=seen,
+            )
             stats = {**stats, "generated": need, "mutated": len(children)}
             proposals[task] = Proposal(np.concatenate([generated, children]), stats=stats)
         return state, proposals
@@ -229,8 +261,9 @@ class Algorithm(base.Algorithm):
         pool = state.pool
         for t, task in enumerate(config.tasks):
             pool = add_to_pool(pool, t, proposals[task].bodies, fitness[task], generation)
-        params, opt_state, d_loss, g_loss = progs.update(state.params, state.opt_state, k_update, pool,
-                                                         jnp.int32(config.gan_updates))
+        params, opt_state, d_loss, g_loss = progs.update(
+            state.params, state.opt_state, k_update, pool, jnp.int32(config.gan_updates)
+        )
 
         # One GA step on the elite set; its children are evaluated next generation (none after the last).
         n_children = config.num_children if generation + 1 < config.generations else 0
@@ -242,15 +275,30 @@ class Algorithm(base.Algorithm):
             n = int(pool.count[t])
             fit = np.asarray(pool.fitness[t, :n])
             n_real = int(np.isfinite(fit).sum())  # failed trainings are parents only if nothing real exists
-            elite = rank_order(fit)[:min(config.num_positives, n_real or n)]
-            children = ga_children(np.asarray(pool.bodies[t, elite], np.int64), n_children,
-                                   numpy_rng(jax.random.fold_in(k_ga, t)), pool_hashes(pool, t),
-                                   rate=config.mutation_rate, attempts=config.mutation_attempts,
-                                   max_tries=config.ga_max_tries)
-            pending[t, :len(children)] = children
+            elite = rank_order(fit)[: min(config.num_positives, n_real or n)]
+            children = ga_children(
+                np.asarray(pool.bodies[t, elite], np.int64),
+                n_children,
+                numpy_rng(jax.random.fold_in(k_ga, t)),
+                pool_hashes(pool, t),
+                rate=config.mutation_rate,
+                attempts=config.mutation_attempts,
+                max_tries=config.ga_max_tries,
+            )
+            pending[t, : len(children)] = children
             counts[t] = len(children)
-        new_state = State(params=params, opt_state=opt_state, pending=jnp.asarray(pending),
-                          pending_count=jnp.asarray(counts), pool=pool, key=key,
-                          generation=jnp.int32(generation + 1))
-        return new_state, {"model_updates": config.gan_updates, "model_loss": float(jnp.mean(g_loss)),
-                           "d_loss": float(jnp.mean(d_loss)), "children": int(counts.sum())}
+        new_state = State(
+            params=params,
+            opt_state=opt_state,
+            pending=jnp.asarray(pending),
+            pending_count=jnp.asarray(counts),
+            pool=pool,
+            key=key,
+            generation=jnp.int32(generation + 1),
+        )
+        return new_state, {
+            "model_updates": config.gan_updates,
+            "model_loss": float(jnp.mean(g_loss)),
+            "d_loss": float(jnp.mean(d_loss)),
+            "children": int(counts.sum()),
+        }

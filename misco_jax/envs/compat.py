@@ -1,43 +1,14 @@
-"""gymnax 1.0 compatibility: observation and action spaces, and the five-value step API.
+"""gymnax 1.0 compatibility: the five-value step API, and unwrapping adapters.
 
 The envs already follow gymnax 1.0's functional API (`reset(key, params)`, `step(key, state, action,
 params)` returning `(obs, state, reward, terminated, truncated, info)` with auto-reset and
 `info["final_observation"]`), so gymnax's own wrappers (LogWrapper, LegacyStepAPIWrapper, ...) take an
-`Env` as it is. gymnax is not a dependency: `Env.observation_space` returns gymnax's `spaces.Box` when
-gymnax is installed and a `Box` with the same fields otherwise."""
+`Env` as it is. Spaces live in `misco_jax.envs.spaces` (re-exported here)."""
+
 from __future__ import annotations
 
-import dataclasses
-from typing import Any
-
-import jax
-import jax.numpy as jnp
-
-
-@dataclasses.dataclass(frozen=True)
-class Box:
-    """gymnax's `spaces.Box` fields and methods, for when gymnax is not installed."""
-
-    low: float
-    high: float
-    shape: tuple
-    dtype: Any = jnp.float32
-
-    def sample(self, key):
-        return jax.random.uniform(key, self.shape, minval=self.low, maxval=self.high).astype(self.dtype)
-
-    def contains(self, x) -> jnp.ndarray:
-        x = jnp.asarray(x)
-        return (x.shape == self.shape) & jnp.all(x >= self.low) & jnp.all(x <= self.high)
-
-
-def box(low: float, high: float, shape: tuple, dtype) -> Any:
-    """gymnax's `spaces.Box(low, high, shape, dtype)` if gymnax imports, else `Box`."""
-    try:
-        from gymnax.environments import spaces
-    except ImportError:
-        return Box(low, high, tuple(shape), dtype)
-    return spaces.Box(low, high, tuple(shape), dtype)
+from misco_jax.envs.env import Env
+from misco_jax.envs.spaces import Box, box  # noqa: F401  (re-exported)
 
 
 class FiveTupleEnv:
@@ -69,8 +40,6 @@ class FiveTupleEnv:
 def unwrap(env):
     """The misco-jax `Env` inside adapters and wrappers that hold it as `_env` (FiveTupleEnv, gymnax's
     wrappers); anything else is returned as it is."""
-    from misco_jax.envs.env import Env
-
     seen = 0
     while not isinstance(env, Env) and hasattr(env, "_env") and seen < 32:
         env, seen = env._env, seen + 1

@@ -1,4 +1,5 @@
 """gymnax-style functional environments over the EvoGym simulator; the body is data in `params`."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -10,7 +11,7 @@ import numpy as np
 from flax import struct
 
 from misco_jax.envs import observations as ob
-from misco_jax.envs.compat import box
+from misco_jax.envs.spaces import box
 from misco_jax.envs.tasks import INSTABILITY_PENALTY, Snapshot, TaskSpec, catcher_layout, get_task
 from misco_jax.sim.numerics import mul, with_x64
 from misco_jax.sim import PHYSICS, fast, physics
@@ -111,6 +112,7 @@ class Env:
         def cast(x):
             x = jnp.asarray(x)
             return x.astype(self.dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+
         return jax.tree.map(cast, tree)
 
     @with_x64
@@ -155,8 +157,9 @@ class Env:
         a = np.asarray(action, dtype=np.float64)
         n = int(params.body.n_actuators)
         if a.ndim != 1 or a.shape[0] != n:
-            raise ValueError(f"action must be a vector of length {n} (one entry per actuator of this body), "
-                             f"got shape {a.shape}")
+            raise ValueError(
+                f"action must be a vector of length {n} (one entry per actuator of this body), got shape {a.shape}"
+            )
         out = np.ones(self.action_size)
         out[:n] = a
         return out
@@ -181,7 +184,7 @@ class Env:
         ceiling = area = extents = None
         if task.floor_reach or task.ceiling_reach:
             # every non-robot point where it is now: the static objects' from the terrain, the moving
-            # objects' (soft terrain, blocks) from the state (suite §6 F8)
+            # objects' (soft terrain, blocks) from the state (docs/evogym.md#physics-the-further-tasks-need)
             terrain = params.terrain
             still = jnp.where(terrain.static_points[:, None], terrain.points[layout].astype(rpos.dtype), jnp.nan)
             seen = jnp.concatenate([still, sim.pos[pr:]])
@@ -192,8 +195,19 @@ class Env:
         if task.shape_metrics:
             seen = ob.readback(rpos)
             area, extents = ob.hull_area(seen, mask), ob.extents(seen, mask)
-        return Snapshot(robot_com, ob.com(rvel, mask), robot_ort, pkg_com, pkg_vcom, pkg_ort, floor,
-                        robot_com_vox, ceiling, area, extents)
+        return Snapshot(
+            robot_com,
+            ob.com(rvel, mask),
+            robot_ort,
+            pkg_com,
+            pkg_vcom,
+            pkg_ort,
+            floor,
+            robot_com_vox,
+            ceiling,
+            area,
+            extents,
+        )
 
     def _observe(self, snap: Snapshot, sim: SimState, params: EnvParams) -> jnp.ndarray:
         pr = self.robot_points
@@ -208,8 +222,13 @@ class Env:
         pos = jnp.concatenate([init, dyn])
         zeros = jnp.zeros_like(pos)
         memo = self.task.init_memo(jax.random.PRNGKey(0) if key is None else key, goals)
-        return EnvState(sim=SimState(pos, zeros, zeros), step=jnp.int32(0), layout=jnp.int32(layout),
-                        memo=memo, overflow=jnp.array(False))
+        return EnvState(
+            sim=SimState(pos, zeros, zeros),
+            step=jnp.int32(0),
+            layout=jnp.int32(layout),
+            memo=memo,
+            overflow=jnp.array(False),
+        )
 
     @with_x64
     def draw_layout(self, key) -> jnp.ndarray:
@@ -244,22 +263,31 @@ class Env:
         Non-finite actions: NaN becomes 1.0 (the rest length), +-inf clips to 1.6 / 0.6, and
         info['nonfinite_action'] is set, so no NaN ever reaches the state."""
         action = jnp.asarray(action, self.dtype)
+        if action.shape != (self.action_size,):  # a wrong shape would otherwise broadcast or fail deep in JAX
+            raise ValueError(
+                f"{self.task_name}: action must have shape (env.action_size,) = ({self.action_size},) "
+                f"(one slot per cell of the capacity; env.action_mask(params) marks the actuators), "
+                f"got {action.shape}; batch with jax.vmap"
+            )
         nonfinite = jnp.any(~jnp.isfinite(action) & params.body.actuator_mask)
         action = jnp.clip(jnp.where(jnp.isnan(action), 1.0, action), ACTION_LOW, ACTION_HIGH)
         pre = self._snapshot(state.sim, params, state.layout)
         if self.physics == "fast":
-            sim, aborted, overflow = fast.env_substeps(state.sim, action, params.body, params.terrain, state.layout,
-                                                       self.lattice, self.capacity)
+            sim, aborted, overflow = fast.env_substeps(
+                state.sim, action, params.body, params.terrain, state.layout, self.lattice, self.capacity
+            )
         else:
-            sim, aborted, overflow = physics.env_substeps(state.sim, action, params.body, params.terrain,
-                                                          state.layout, self.capacity)
+            sim, aborted, overflow = physics.env_substeps(
+                state.sim, action, params.body, params.terrain, state.layout, self.capacity
+            )
         post = dataclasses.replace(self._snapshot(sim, params, state.layout), memo=state.memo)
         reward, terminated, memo = self.task.reward(pre, post, state.memo)
         reward = reward + jnp.where(aborted, INSTABILITY_PENALTY, 0.0)
         terminated = terminated | aborted
         obs = self._observe(post, sim, params)
-        new_state = EnvState(sim=sim, step=state.step + 1, layout=state.layout, memo=memo,
-                             overflow=state.overflow | overflow)
+        new_state = EnvState(
+            sim=sim, step=state.step + 1, layout=state.layout, memo=memo, overflow=state.overflow | overflow
+        )
         info = {"unstable": aborted, "contact_overflow": new_state.overflow, "nonfinite_action": nonfinite}
         return obs, new_state, reward.astype(self.dtype), terminated, info
 
@@ -269,15 +297,14 @@ class Env:
 
         `truncated` is the time limit (EvoGym's max_episode_steps), kept apart from `terminated`.
         When the episode ends, obs and state are those of a fresh episode (layout drawn from key);
-        the last observation of the finished episode is info['final_observation'] (gymnax 1.0's name;
-        also info['final_obs'])."""
+        the last observation of the finished episode is info['final_observation'] (gymnax 1.0's name)."""
         obs, new_state, reward, terminated, info = self.step_no_reset(state, action, params)
         truncated = (new_state.step >= self.max_steps) & ~terminated
         done = terminated | truncated
         reset_obs, reset_state = self.reset(key, params)
         state_out = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, new_state)
         obs_out = jnp.where(done, reset_obs, obs)
-        info = dict(info, final_obs=obs, final_observation=obs)
+        info = dict(info, final_observation=obs)
         return obs_out, state_out, reward, terminated, truncated, info
 
 

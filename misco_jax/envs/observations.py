@@ -1,13 +1,14 @@
-"""EvoGym's observation helpers (model §6) on padded point arrays with masks, in sim units."""
+"""EvoGym's observation helpers (docs/evogym.md#observations) on padded point arrays with masks, in sim
+units."""
+
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from misco_jax.sim.numerics import cross, dot2, exact_div, mul
 
-TRUNC_PI = 3.1415926  # EvoGym's orientation uses this truncated value (model §6.3)
+TRUNC_PI = 3.1415926  # EvoGym's orientation uses this truncated value (docs/evogym.md#orientation)
 
 
 def sequential_sum(values: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
@@ -45,7 +46,7 @@ def relative_positions(points, mask, center_voxels):
 def eigen_sum(points: jnp.ndarray, n) -> jnp.ndarray:
     """Sum of the first n rows of `points` (n >= 1, traced) in the order of Eigen 3.3.90's vectorised
     partial reduction, which EvoGym's C++ orientation helper uses for its centre of mass
-    (evogym-tasks-suite.md §2.3): s = p0; s += (p_i + p_i+1) + (p_i+2 + p_i+3) for i = 1, 5, ... < L
+    (docs/evogym.md#orientation): s = p0; s += (p_i + p_i+1) + (p_i+2 + p_i+3) for i = 1, 5, ... < L
     with L = (n - 1) & ~3; then s += p_i one by one up to n - 1. At an undeformed shape (Catcher's
     package, any body at reset) the sign of the orientation's cross sum is decided by these bits."""
     cap = points.shape[0]
@@ -63,11 +64,12 @@ def eigen_sum(points: jnp.ndarray, n) -> jnp.ndarray:
 
 
 def orientation(points, ref_points, mask) -> jnp.ndarray:
-    """Counter-clockwise rotation estimate in [0, 2pi) relative to the reference shape (model §6.3).
+    """Counter-clockwise rotation estimate in [0, 2pi) relative to the reference shape
+    (docs/evogym.md#orientation).
 
-    The real points must come first (EvoGym's point order, padding after them). Arithmetic as in
-    evogym-tasks-suite.md §2.3: the centre of mass in Eigen's reduction order, each dot product as two
-    rounded products and one addition."""
+    The real points must come first (EvoGym's point order, padding after them). Arithmetic as described
+    there: the centre of mass in Eigen's reduction order, each dot product as two rounded products and
+    one addition."""
     count = jnp.maximum(mask.sum(), 1)
     n = count.astype(points.dtype)
     c_now, c_ref = exact_div(eigen_sum(points, count), n), exact_div(eigen_sum(ref_points, count), n)
@@ -87,8 +89,8 @@ def orientation(points, ref_points, mask) -> jnp.ndarray:
 
 
 def _column_sensor(center_voxels, points, reach: int, span: float, below: bool) -> jnp.ndarray:
-    """Distances (sim units, 0..span / 10) from the COM to the nearest points below (the floor sensor,
-    model §6.4) or above it (the ceiling sensor, evogym-tasks-suite.md §2.2) in 2*reach+1 columns,
+    """Distances (sim units, 0..span / 10) from the COM to the nearest points below (the floor sensor)
+    or above it (the ceiling sensor; docs/evogym.md#floor-and-ceiling-sensors) in 2*reach+1 columns,
     k = -reach..reach. Computed in voxel units, with EvoGym's strict window tests c + (k -+ 0.5), so
     points exactly on a column edge count in neither column, as in EvoGym."""
     c = center_voxels
@@ -110,7 +112,8 @@ def _column_sensor(center_voxels, points, reach: int, span: float, below: bool) 
 
 
 def floor_sensor(center_voxels, terrain_points, reach: int, span: float = 5.0) -> jnp.ndarray:
-    """Heights (sim units, 0..0.5) of the terrain below the body at 2*reach+1 columns (model §6.4).
+    """Heights (sim units, 0..0.5) of the terrain below the body at 2*reach+1 columns
+    (docs/evogym.md#floor-and-ceiling-sensors).
 
     `center_voxels` is the body's COM in voxel units; window edges use EvoGym's c + (k - 0.5)."""
     return _column_sensor(center_voxels, terrain_points, reach, span, below=True)
@@ -118,21 +121,23 @@ def floor_sensor(center_voxels, terrain_points, reach: int, span: float = 5.0) -
 
 def ceiling_sensor(center_voxels, terrain_points, reach: int, span: float = 5.0) -> jnp.ndarray:
     """Clearances (sim units, 0..0.5) to the terrain above the body at 2*reach+1 columns
-    (evogym-tasks-suite.md §2.2, CaveCrawler-v0 and Climber-v2): side walls count, as in EvoGym."""
+    (docs/evogym.md#floor-and-ceiling-sensors; CaveCrawler-v0 and Climber-v2): side walls count, as in
+    EvoGym."""
     return _column_sensor(center_voxels, terrain_points, reach, span, below=False)
 
 
 def readback(points: jnp.ndarray) -> jnp.ndarray:
     """Positions as EvoGym's `object_pos_at_time` returns them to the task code: divided by the voxel
-    size and multiplied by it again (evogym-tasks-suite.md §2.1)."""
+    size and multiplied by it again (docs/evogym.md#readback)."""
     return mul(exact_div(points, 0.1), 0.1)
 
 
 def hull_area(points: jnp.ndarray, mask: jnp.ndarray) -> jnp.ndarray:
-    """Area of the convex hull of the masked points (evogym-tasks-suite.md §2.4), counter-clockwise.
+    """Area of the convex hull of the masked points (docs/evogym.md#hull-area-and-extents),
+    counter-clockwise.
 
     EvoGym marches around the hull by gift wrapping; any exact hull gives the same area to rounding
-    (the spec measured <= 3e-16), so this is Andrew's monotone chain: points sorted by (x, y), then a
+    (measured <= 3e-16), so this is Andrew's monotone chain: points sorted by (x, y), then a
     lower and an upper chain, each a stack popped while the last turn is not counter-clockwise. Each
     keep-or-pop decision is one sign test, so nearly collinear points cannot make the chains disagree
     (an all-pairs edge test can count an edge twice). The shoelace sum runs over both chains."""

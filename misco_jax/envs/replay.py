@@ -1,4 +1,5 @@
 """The parity contract: replay an open-loop action sequence and return EvoGym-shaped numpy arrays."""
+
 from __future__ import annotations
 
 import jax
@@ -18,12 +19,20 @@ _PROGRAMS: dict = {}  # (task, capacity, precision, physics) -> jitted chunk run
 def _chunk_runner(env: Env):
     key = (env.task_name, env.capacity, env.precision, env.physics)
     if key not in _PROGRAMS:
+
         def run(state, actions, params):
             def one(st, a):
                 obs, st, reward, terminated, info = env.step_no_reset(st, a, params)
-                out = dict(pos=st.sim.pos, vel=st.sim.vel, obs=obs, reward=reward, terminated=terminated,
-                           overflow=info["contact_overflow"])
+                out = dict(
+                    pos=st.sim.pos,
+                    vel=st.sim.vel,
+                    obs=obs,
+                    reward=reward,
+                    terminated=terminated,
+                    overflow=info["contact_overflow"],
+                )
                 return st, out
+
             return jax.lax.scan(one, state, actions)
 
         _PROGRAMS[key] = jax.jit(run)
@@ -31,8 +40,18 @@ def _chunk_runner(env: Env):
 
 
 @with_x64
-def replay(task, body, actions, *, start=None, package_offset=None, goals=None, precision="float64",
-           capacity: Capacity | None = None, physics: str = "exact") -> dict:
+def replay(
+    task,
+    body,
+    actions,
+    *,
+    start=None,
+    package_offset=None,
+    goals=None,
+    precision="float64",
+    capacity: Capacity | None = None,
+    physics: str = "exact",
+) -> dict:
     """Run `actions` (T, n_act) open loop in `task` from reset and return what EvoGym would report.
 
     Returns unpadded numpy arrays in EvoGym's point order and sim units: robot_pos and robot_vel
@@ -51,8 +70,7 @@ def replay(task, body, actions, *, start=None, package_offset=None, goals=None, 
     acts = np.asarray(actions, dtype=np.float64)
     n_act = int(params.body.n_actuators)
     if acts.ndim != 2 or acts.shape[1] != n_act:
-        raise ValueError(f"actions must have shape (T, {n_act}) for this body ({n_act} actuators), "
-                         f"got {acts.shape}")
+        raise ValueError(f"actions must have shape (T, {n_act}) for this body ({n_act} actuators), got {acts.shape}")
     if package_offset is not None:
         layout = layout_for_offset(env, package_offset)
     else:
@@ -65,7 +83,7 @@ def replay(task, body, actions, *, start=None, package_offset=None, goals=None, 
     runner = _chunk_runner(env)
     outs, steps = [], T
     for c0 in range(0, T, CHUNK):
-        state, out = runner(state, jnp.asarray(padded[c0:c0 + CHUNK], env.dtype), params)
+        state, out = runner(state, jnp.asarray(padded[c0 : c0 + CHUNK], env.dtype), params)
         outs.append(jax.tree.map(np.asarray, out))
         term = np.nonzero(outs[-1]["terminated"][: T - c0])[0]
         if len(term):  # EvoGym's episode ends at the first terminated step
@@ -87,13 +105,16 @@ def replay(task, body, actions, *, start=None, package_offset=None, goals=None, 
         "terminated": series("terminated", None) if outs else np.zeros(0, bool),
     }
     if env.task.has_package:
-        moving = np.transpose(pos[:, env.robot_points:], (0, 2, 1))
+        moving = np.transpose(pos[:, env.robot_points :], (0, 2, 1))
         result["package_pos"] = moving
         result["objects"] = {  # EvoGym's global order, each object in its own point order
-            m.obj.name: moving[:, :, m.start - env.robot_points:m.start - env.robot_points + m.topo.n_points]
-            for m in moving_objects(env.world, env.capacity)}
+            m.obj.name: moving[:, :, m.start - env.robot_points : m.start - env.robot_points + m.topo.n_points]
+            for m in moving_objects(env.world, env.capacity)
+        }
     if outs and series("overflow", None).any():
-        raise RuntimeError("a cell box spanned more voxels than the contact window holds (a cell box over "
-                           "twice a voxel wide; the clamps hold a cell to about 0.18); results would not be exact. Replay again with "
-                           "a larger Capacity(window=...)")
+        raise RuntimeError(
+            "a cell box spanned more voxels than the contact window holds (a cell box over "
+            "twice a voxel wide; the clamps hold a cell to about 0.18); results would not be exact. Replay again with "
+            "a larger Capacity(window=...)"
+        )
     return result

@@ -1,5 +1,5 @@
-"""EvoGym's tasks: worlds, observation layouts, rewards and terminations (model §7 for the first nine,
-evogym-tasks-suite.md §4 for the further ones)."""
+"""EvoGym's tasks: worlds, observation layouts, rewards and terminations (docs/evogym.md#tasks)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -12,7 +12,6 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from misco_jax.envs import observations as ob
 from misco_jax.sim.numerics import mul
 from misco_jax.sim.scene import WorldSpec
 from misco_jax.sim.world import load_object, load_world, placed, sort_objects
@@ -66,6 +65,7 @@ def _file_world(file: str, start: tuple[int, int]) -> Callable[[], WorldSpec]:
     def build() -> WorldSpec:
         _, objs = load_world(file)
         return WorldSpec(robot_start=start, layouts=(tuple(sort_objects(objs)),))
+
     return build
 
 
@@ -79,18 +79,47 @@ def _catcher_world() -> WorldSpec:
     pkg, peg = load_object("package"), load_object("peg")
     layouts, offsets = [], []
     for ox, oy in itertools.product(CATCHER_X, CATCHER_Y):
-        objs = list(ground) + [placed(pkg, "package", 21 + ox, 41 + oy), placed(peg, "peg1", 17 + ox, 39 + oy),
-                               placed(peg, "peg2", 19 + ox, 25 + oy)]
+        objs = list(ground) + [
+            placed(pkg, "package", 21 + ox, 41 + oy),
+            placed(peg, "peg1", 17 + ox, 39 + oy),
+            placed(peg, "peg2", 19 + ox, 25 + oy),
+        ]
         layouts.append(tuple(sort_objects(objs)))
         offsets.append((ox, oy))
     return WorldSpec(robot_start=(22, 1), layouts=tuple(layouts), layout_offsets=tuple(offsets))
 
 
-# Traverser-v0's movable rigid blocks (suite §4.10): (x, y, side) of block_0 .. block_26
-TRAVERSER_BLOCKS = ((20, 1, 3), (24, 1, 3), (27, 1, 2), (31, 1, 3), (34, 1, 3), (38, 1, 2), (41, 1, 3), (45, 1, 3),
-                    (21, 4, 3), (24, 4, 2), (26, 4, 1), (29, 4, 2), (31, 4, 3), (34, 4, 2), (36, 4, 2), (40, 4, 3),
-                    (43, 4, 2), (46, 4, 3), (20, 7, 2), (23, 7, 2), (26, 7, 2), (29, 7, 2), (32, 7, 2), (35, 7, 2),
-                    (38, 7, 2), (41, 7, 2), (44, 7, 2))
+# Traverser-v0's movable rigid blocks (docs/evogym.md#traverser-v0-blocks): (x, y, side) of block_0 ..
+# block_26
+TRAVERSER_BLOCKS = (
+    (20, 1, 3),
+    (24, 1, 3),
+    (27, 1, 2),
+    (31, 1, 3),
+    (34, 1, 3),
+    (38, 1, 2),
+    (41, 1, 3),
+    (45, 1, 3),
+    (21, 4, 3),
+    (24, 4, 2),
+    (26, 4, 1),
+    (29, 4, 2),
+    (31, 4, 3),
+    (34, 4, 2),
+    (36, 4, 2),
+    (40, 4, 3),
+    (43, 4, 2),
+    (46, 4, 3),
+    (20, 7, 2),
+    (23, 7, 2),
+    (26, 7, 2),
+    (29, 7, 2),
+    (32, 7, 2),
+    (35, 7, 2),
+    (38, 7, 2),
+    (41, 7, 2),
+    (44, 7, 2),
+)
 
 
 @functools.cache
@@ -128,10 +157,12 @@ def _walker(pre, post, flips):
 
 def _climb(line):
     """Climber-v0/v1: Δy of the robot; +1 and terminated once its COM's y passes `line`."""
+
     def reward(pre, post, flips):
         r = _dx(pre, post, 1)
         done = post.robot_com[1] > line
         return r + jnp.where(done, 1.0, 0.0), done, flips
+
     return reward
 
 
@@ -175,13 +206,15 @@ def _jumper(pre, post, flips):
 
 
 # ---------------------------------------------------------------------------------------------
-# rewards shared by several tasks, and those of the further tasks (evogym-tasks-suite.md §4);
-# thresholds are the float64 values EvoGym's expressions produce (§0), which matter only at exact ties
+# rewards shared by several tasks, and those of the further tasks (docs/evogym.md#the-further-tasks);
+# thresholds are the float64 values EvoGym's expressions produce (docs/evogym.md#units-and-conventions),
+# which matter only at exact ties
 
 
 def _goal_and_fall(goal_x=None, goal_bonus=2.0, band=None, fall_y=None):
     """Δx of the robot, then a goal bonus past goal_x (terminated), then -3 and terminated when the
     orientation is inside `band` (open interval) or the COM's y is below fall_y, in that order."""
+
     def reward(pre, post, flips):
         r = _dx(pre, post)
         done = jnp.array(False)
@@ -195,6 +228,7 @@ def _goal_and_fall(goal_x=None, goal_bonus=2.0, band=None, fall_y=None):
             fell = post.robot_com[1] < fall_y
             r, done = r + jnp.where(fell, -3.0, 0.0), done | fell
         return r, done, flips
+
     return reward
 
 
@@ -209,6 +243,7 @@ def _toward(target):
         rx = jnp.abs(tx - pre.robot_com[0]) - jnp.abs(tx - post.robot_com[0])
         ry = jnp.abs(ty - pre.robot_com[1]) - jnp.abs(ty - post.robot_com[1])
         return rx + ry, jnp.array(False), flips
+
     return reward
 
 
@@ -226,7 +261,8 @@ def _lifter(pre, post, flips):
 
 
 def _carrier_v1(pre, post, flips):
-    # EvoGym first computes a package-to-table term and then overwrites it (suite §8 item 2): no effect
+    # EvoGym first computes a package-to-table term and then overwrites it (docs/evogym.md#the-further-tasks):
+    # no effect
     r = jnp.abs(4.0 - pre.robot_com[0]) - jnp.abs(4.0 - post.robot_com[0])
     h = jnp.where(post.pkg_com[0] > 2.0, 0.4, 0.6000000000000001)
     r = r + jnp.where(post.pkg_com[1] < h, mul(10.0, post.pkg_com[1] - pre.pkg_com[1]), 0.0)
@@ -257,7 +293,7 @@ def _beam_slider(pre, post, flips):
 
 
 # ---------------------------------------------------------------------------------------------
-# BidirectionalWalker-v0's goals (suite §4.23, §5)
+# BidirectionalWalker-v0's goals (docs/evogym.md#bidirectionalwalker-v0-goals)
 
 GOAL_BUFFER = 32  # goals held at once; a list that runs past it is continued from the goal key
 
@@ -300,8 +336,16 @@ def draw_goals(key, goals=None) -> GoalState:
             raise ValueError(f"goals must list 1..{GOAL_BUFFER} goal x positions, got {len(g)}")
         buf = np.zeros(GOAL_BUFFER, np.int32)
         buf[: len(g)] = g
-        return GoalState(jnp.asarray(buf), zero, zero, jnp.array(True), jnp.int32(len(g)), jnp.int32(g[-1]),
-                         jnp.int32(100), jax.random.PRNGKey(0))
+        return GoalState(
+            jnp.asarray(buf),
+            zero,
+            zero,
+            jnp.array(True),
+            jnp.int32(len(g)),
+            jnp.int32(g[-1]),
+            jnp.int32(100),
+            jax.random.PRNGKey(0),
+        )
     buf, closed, length, cur, dist, key = _draw_goal_block(key, jnp.int32(35), zero, zero)
     return GoalState(buf, zero, zero, closed, length, cur, dist, key)
 
@@ -335,6 +379,7 @@ def _goal_obs(s: Snapshot) -> list:
 def _biwalk(pre, post, gs: GoalState):
     """Reward for the last goal evaluated: a reached goal's progress gives way to the next goal's, and
     several goals can be reached in one step; +1 and terminated when the list is done."""
+
     def more(c):
         _, hit, gs = c
         return hit & ~(gs.closed & (gs.k >= gs.length))
@@ -354,6 +399,7 @@ def _biwalk(pre, post, gs: GoalState):
 def _shape(metric):
     def reward(pre, post, flips):
         return metric(pre, post), jnp.array(False), flips
+
     return reward
 
 
@@ -367,46 +413,119 @@ def _vcom_ort(s):
 
 def _carry(name, start, max_steps, reward):
     """Carrier-v0/v1, Pusher-v0/v1, Thrower-v0: [vcom(r), c_p - c_r, vcom(p), relpos]."""
-    return TaskSpec(name, _file_world(name, start), max_steps,
-                    lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom], lambda s: [], 6, 0, reward)
+    return TaskSpec(
+        name,
+        _file_world(name, start),
+        max_steps,
+        lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom],
+        lambda s: [],
+        6,
+        0,
+        reward,
+    )
 
 
 def _traverse(name, start, max_steps, reward):
     """DownStepper-v0, PlatformJumper-v0, UpStepper-v0, ObstacleTraverser-v0/v1, Hurdler-v0, GapJumper-v0:
     [vcom, ort, relpos, floor D5]."""
-    return TaskSpec(name, _file_world(name, start), max_steps, _vcom_ort, lambda s: [s.floor], 3, 11, reward,
-                    robot_orientation=True, floor_reach=5)
+    return TaskSpec(
+        name,
+        _file_world(name, start),
+        max_steps,
+        _vcom_ort,
+        lambda s: [s.floor],
+        3,
+        11,
+        reward,
+        robot_orientation=True,
+        floor_reach=5,
+    )
 
 
 def _shape_task(name, max_steps, metric):
-    return TaskSpec(name, _file_world("ShapeChange", (7, 1)), max_steps, lambda s: [], lambda s: [], 0, 0,
-                    _shape(metric), shape_metrics=True)
+    return TaskSpec(
+        name,
+        _file_world("ShapeChange", (7, 1)),
+        max_steps,
+        lambda s: [],
+        lambda s: [],
+        0,
+        0,
+        _shape(metric),
+        shape_metrics=True,
+    )
 
 
 TASKS: dict[str, TaskSpec] = {
-    "Walker-v0": TaskSpec("Walker-v0", _file_world("Walker-v0", (1, 1)), 500,
-                          lambda s: [s.robot_vcom], lambda s: [], 2, 0, _walker),
-    "Climber-v0": TaskSpec("Climber-v0", _file_world("Climber-v0", (1, 1)), 400,
-                           lambda s: [s.robot_vcom], lambda s: [], 2, 0, _climb(86 * 0.1)),
+    "Walker-v0": TaskSpec(
+        "Walker-v0", _file_world("Walker-v0", (1, 1)), 500, lambda s: [s.robot_vcom], lambda s: [], 2, 0, _walker
+    ),
+    "Climber-v0": TaskSpec(
+        "Climber-v0",
+        _file_world("Climber-v0", (1, 1)),
+        400,
+        lambda s: [s.robot_vcom],
+        lambda s: [],
+        2,
+        0,
+        _climb(86 * 0.1),
+    ),
     "DownStepper-v0": _traverse("DownStepper-v0", (1, 11), 500, _goal_and_fall(74 * 0.1, band=UPRIGHT)),
     "Carrier-v0": _carry("Carrier-v0", (1, 1), 500, _carrier),
     "Pusher-v0": _carry("Pusher-v0", (1, 1), 500, _pusher),
-    "Catcher-v0": TaskSpec("Catcher-v0", _catcher_world, 400, _catcher_obs, lambda s: [], 7, 0, _catcher,
-                           package_orientation=True),
+    "Catcher-v0": TaskSpec(
+        "Catcher-v0", _catcher_world, 400, _catcher_obs, lambda s: [], 7, 0, _catcher, package_orientation=True
+    ),
     "PlatformJumper-v0": _traverse("PlatformJumper-v0", (1, 6), 1000, _goal_and_fall(band=UPRIGHT, fall_y=4 * 0.1)),
-    "Flipper-v0": TaskSpec("Flipper-v0", _file_world("Flipper-v0", (60, 1)), 600,
-                           lambda s: [s.robot_ort[None]], lambda s: [], 1, 0, _flipper, robot_orientation=True),
-    "Jumper-v0": TaskSpec("Jumper-v0", _file_world("Jumper-v0", (32, 1)), 500,
-                          lambda s: [s.robot_vcom], lambda s: [s.floor], 2, 5, _jumper, floor_reach=2),
-    # the further tasks whose physics the first nine already need (evogym-tasks-suite.md §6)
-    "Balancer-v0": TaskSpec("Balancer-v0", _file_world("Balancer-v0", (15, 3)), 600,
-                            lambda s: [s.robot_ort[None]], lambda s: [], 1, 0, _toward((1.7000000000000002, 0.5)),
-                            robot_orientation=True),
-    "Balancer-v1": TaskSpec("Balancer-v1", _file_world("Balancer-v1", (10, 1)), 600,
-                            lambda s: [s.robot_ort[None]], lambda s: [], 1, 0, _toward((1.75, 0.6000000000000001)),
-                            robot_orientation=True),
-    "UpStepper-v0": _traverse("UpStepper-v0", (1, 1), 600,
-                              _goal_and_fall(6.9, band=(1.3089969389957472, 4.974188368183839))),
+    "Flipper-v0": TaskSpec(
+        "Flipper-v0",
+        _file_world("Flipper-v0", (60, 1)),
+        600,
+        lambda s: [s.robot_ort[None]],
+        lambda s: [],
+        1,
+        0,
+        _flipper,
+        robot_orientation=True,
+    ),
+    "Jumper-v0": TaskSpec(
+        "Jumper-v0",
+        _file_world("Jumper-v0", (32, 1)),
+        500,
+        lambda s: [s.robot_vcom],
+        lambda s: [s.floor],
+        2,
+        5,
+        _jumper,
+        floor_reach=2,
+    ),
+    # the further tasks whose physics the first nine already need
+    # (docs/evogym.md#physics-the-further-tasks-need)
+    "Balancer-v0": TaskSpec(
+        "Balancer-v0",
+        _file_world("Balancer-v0", (15, 3)),
+        600,
+        lambda s: [s.robot_ort[None]],
+        lambda s: [],
+        1,
+        0,
+        _toward((1.7000000000000002, 0.5)),
+        robot_orientation=True,
+    ),
+    "Balancer-v1": TaskSpec(
+        "Balancer-v1",
+        _file_world("Balancer-v1", (10, 1)),
+        600,
+        lambda s: [s.robot_ort[None]],
+        lambda s: [],
+        1,
+        0,
+        _toward((1.75, 0.6000000000000001)),
+        robot_orientation=True,
+    ),
+    "UpStepper-v0": _traverse(
+        "UpStepper-v0", (1, 1), 600, _goal_and_fall(6.9, band=(1.3089969389957472, 4.974188368183839))
+    ),
     "ObstacleTraverser-v0": _traverse("ObstacleTraverser-v0", (2, 1), 1000, _goal_and_fall(7.9, band=UPRIGHT)),
     "ObstacleTraverser-v1": _traverse("ObstacleTraverser-v1", (2, 4), 1000, _goal_and_fall(5.9)),
     "Hurdler-v0": _traverse("Hurdler-v0", (2, 4), 1000, _goal_and_fall(band=UPRIGHT)),
@@ -416,30 +535,104 @@ TASKS: dict[str, TaskSpec] = {
     "AreaMinimizer-v0": _shape_task("AreaMinimizer-v0", 600, lambda a, b: mul(10.0, a.hull_area - b.hull_area)),
     "WingspanMazimizer-v0": _shape_task("WingspanMazimizer-v0", 600, lambda a, b: b.extents[0] - a.extents[0]),
     "HeightMaximizer-v0": _shape_task("HeightMaximizer-v0", 500, lambda a, b: b.extents[1] - a.extents[1]),
-    "Lifter-v0": TaskSpec("Lifter-v0", _file_world("Lifter-v0", (2, 3)), 300,
-                          lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom, s.pkg_ort[None]],
-                          lambda s: [], 7, 0, _lifter, package_orientation=True),
+    "Lifter-v0": TaskSpec(
+        "Lifter-v0",
+        _file_world("Lifter-v0", (2, 3)),
+        300,
+        lambda s: [s.robot_vcom, s.pkg_com - s.robot_com, s.pkg_vcom, s.pkg_ort[None]],
+        lambda s: [],
+        7,
+        0,
+        _lifter,
+        package_orientation=True,
+    ),
     "Carrier-v1": _carry("Carrier-v1", (1, 4), 1000, _carrier_v1),
     "Pusher-v1": _carry("Pusher-v1", (13, 1), 600, _pusher_v1),
-    "BeamToppler-v0": TaskSpec("BeamToppler-v0", _file_world("BeamToppler-v0", (1, 1)), 1000, _catcher_obs,
-                               lambda s: [], 7, 0, _beam_toppler, package_orientation=True),
-    "BeamSlider-v0": TaskSpec("BeamSlider-v0", _file_world("BeamSlider-v0", (1, 1)), 1000, _catcher_obs,
-                              lambda s: [], 7, 0, _beam_slider, package_orientation=True),
-    "BidirectionalWalker-v0": TaskSpec("BidirectionalWalker-v0", _file_world("BidirectionalWalker-v0", (33, 1)),
-                                       1000, lambda s: [s.robot_vcom], _goal_obs, 2, 3, _biwalk,
-                                       init_memo=draw_goals),
-    "Traverser-v0": TaskSpec("Traverser-v0", _traverser_world, 600, _vcom_ort, lambda s: [s.floor], 3, 11,
-                             _goal_and_fall(5.9), robot_orientation=True, floor_reach=5),
-    # objects mixing fixed and soft cells (suite §6 F1): a sagging bridge, a soft cave, soft pipe walls
-    "BridgeWalker-v0": TaskSpec("BridgeWalker-v0", _file_world("BridgeWalker-v0", (2, 5)), 500, _vcom_ort,
-                                lambda s: [], 3, 0, _goal_and_fall(6.0, goal_bonus=1.0), robot_orientation=True),
-    "CaveCrawler-v0": TaskSpec("CaveCrawler-v0", _file_world("CaveCrawler-v0", (1, 2)), 1000,
-                               lambda s: [s.robot_vcom], lambda s: [s.floor, s.ceiling], 2, 22,
-                               _goal_and_fall(6.9, goal_bonus=1.0), floor_reach=5, ceiling_reach=5),
-    "Climber-v1": TaskSpec("Climber-v1", _file_world("Climber-v1", (1, 1)), 600, lambda s: [s.robot_vcom],
-                           lambda s: [], 2, 0, _climb(6.5)),
-    "Climber-v2": TaskSpec("Climber-v2", _file_world("Climber-v2", (1, 1)), 1000, _vcom_ort,
-                           lambda s: [s.ceiling], 3, 7, _climber_v2, robot_orientation=True, ceiling_reach=3),
+    "BeamToppler-v0": TaskSpec(
+        "BeamToppler-v0",
+        _file_world("BeamToppler-v0", (1, 1)),
+        1000,
+        _catcher_obs,
+        lambda s: [],
+        7,
+        0,
+        _beam_toppler,
+        package_orientation=True,
+    ),
+    "BeamSlider-v0": TaskSpec(
+        "BeamSlider-v0",
+        _file_world("BeamSlider-v0", (1, 1)),
+        1000,
+        _catcher_obs,
+        lambda s: [],
+        7,
+        0,
+        _beam_slider,
+        package_orientation=True,
+    ),
+    "BidirectionalWalker-v0": TaskSpec(
+        "BidirectionalWalker-v0",
+        _file_world("BidirectionalWalker-v0", (33, 1)),
+        1000,
+        lambda s: [s.robot_vcom],
+        _goal_obs,
+        2,
+        3,
+        _biwalk,
+        init_memo=draw_goals,
+    ),
+    "Traverser-v0": TaskSpec(
+        "Traverser-v0",
+        _traverser_world,
+        600,
+        _vcom_ort,
+        lambda s: [s.floor],
+        3,
+        11,
+        _goal_and_fall(5.9),
+        robot_orientation=True,
+        floor_reach=5,
+    ),
+    # objects mixing fixed and soft cells (docs/evogym.md#physics-the-further-tasks-need): a sagging bridge,
+    # a soft cave, soft pipe walls
+    "BridgeWalker-v0": TaskSpec(
+        "BridgeWalker-v0",
+        _file_world("BridgeWalker-v0", (2, 5)),
+        500,
+        _vcom_ort,
+        lambda s: [],
+        3,
+        0,
+        _goal_and_fall(6.0, goal_bonus=1.0),
+        robot_orientation=True,
+    ),
+    "CaveCrawler-v0": TaskSpec(
+        "CaveCrawler-v0",
+        _file_world("CaveCrawler-v0", (1, 2)),
+        1000,
+        lambda s: [s.robot_vcom],
+        lambda s: [s.floor, s.ceiling],
+        2,
+        22,
+        _goal_and_fall(6.9, goal_bonus=1.0),
+        floor_reach=5,
+        ceiling_reach=5,
+    ),
+    "Climber-v1": TaskSpec(
+        "Climber-v1", _file_world("Climber-v1", (1, 1)), 600, lambda s: [s.robot_vcom], lambda s: [], 2, 0, _climb(6.5)
+    ),
+    "Climber-v2": TaskSpec(
+        "Climber-v2",
+        _file_world("Climber-v2", (1, 1)),
+        1000,
+        _vcom_ort,
+        lambda s: [s.ceiling],
+        3,
+        7,
+        _climber_v2,
+        robot_orientation=True,
+        ceiling_reach=3,
+    ),
 }
 
 ALIASES = {"WingspanMaximizer-v0": "WingspanMazimizer-v0"}  # EvoGym registers the misspelling

@@ -1,6 +1,6 @@
 """Gaussian-process regression for BO as pure JAX functions: Matérn-5/2 kernel, padded posterior, evidence, EI.
 
-What GPyOpt's `GPModel` does for EvoGym's BO (misco-reference.md section 6.2), rewritten:
+What GPyOpt's `GPModel` does for EvoGym's BO (docs/evogym.md#bo), rewritten:
 
 * GPRegression with an isotropic Matérn-5/2 kernel (variance 1, lengthscale 1 at creation) and Gaussian
   noise started at 0.01 Var(Y) and bounded to [1e-9, 1e6]; zero prior mean on standardised targets;
@@ -17,6 +17,7 @@ get an identity block in the covariance and a zero target, which leaves the post
 of the real rows unchanged. Hyper-parameters live as `theta` (3,) float64 in the optimiser's space:
 (log variance, log lengthscale, z) with log noise = log lo + (log hi - log lo) sigmoid(z), so the noise
 bound holds without clipping (GPy bounds it with a logistic in linear space)."""
+
 from __future__ import annotations
 
 import math
@@ -50,9 +51,14 @@ def make_theta(variance, lengthscale, noise):
     """theta (..., 3) from positive hyper-parameters; the noise is clipped into NOISE_BOUNDS."""
     noise = jnp.clip(jnp.asarray(noise, jnp.float64), NOISE_BOUNDS[0] * (1 + 1e-9), NOISE_BOUNDS[1] * (1 - 1e-9))
     u = (jnp.log(noise) - _LOG_LO) / (_LOG_HI - _LOG_LO)
-    return jnp.stack([jnp.log(jnp.asarray(variance, jnp.float64) * jnp.ones_like(noise)),
-                      jnp.log(jnp.asarray(lengthscale, jnp.float64) * jnp.ones_like(noise)),
-                      jnp.log(u) - jnp.log1p(-u)], axis=-1)
+    return jnp.stack(
+        [
+            jnp.log(jnp.asarray(variance, jnp.float64) * jnp.ones_like(noise)),
+            jnp.log(jnp.asarray(lengthscale, jnp.float64) * jnp.ones_like(noise)),
+            jnp.log(u) - jnp.log1p(-u),
+        ],
+        axis=-1,
+    )
 
 
 @with_x64
@@ -97,7 +103,7 @@ def standardize(y, mask):
 def sq_distances(x1, x2):
     """Squared Euclidean distances (n1, n2) between rows."""
     x1, x2 = jnp.asarray(x1, jnp.float64), jnp.asarray(x2, jnp.float64)
-    d2 = jnp.sum(x1 ** 2, -1)[:, None] + jnp.sum(x2 ** 2, -1)[None, :] - 2.0 * x1 @ x2.T
+    d2 = jnp.sum(x1**2, -1)[:, None] + jnp.sum(x2**2, -1)[None, :] - 2.0 * x1 @ x2.T
     return jnp.maximum(d2, 0.0)
 
 
@@ -108,7 +114,7 @@ def matern52(x1, x2, variance, lengthscale):
     positive = d2 > 0
     # sqrt's gradient is infinite at 0 although the kernel's is finite: keep 0 out of the sqrt
     r = jnp.where(positive, jnp.sqrt(jnp.where(positive, d2, 1.0)), 0.0) / lengthscale
-    return variance * (1.0 + _SQRT5 * r + (5.0 / 3.0) * r ** 2) * jnp.exp(-_SQRT5 * r)
+    return variance * (1.0 + _SQRT5 * r + (5.0 / 3.0) * r**2) * jnp.exp(-_SQRT5 * r)
 
 
 def _train_covariance(theta, x, mask):
@@ -150,7 +156,7 @@ def predict(post: Posterior, xs, include_noise: bool = True):
     ks = jnp.where(post.mask[None, :], matern52(xs, post.x, variance, lengthscale), 0.0)  # (M, N)
     mean = ks @ post.alpha
     v = jax.scipy.linalg.solve_triangular(post.chol, ks.T, lower=True)  # (N, M)
-    var = variance - jnp.sum(v ** 2, axis=0) + jnp.where(include_noise, noise, 0.0)
+    var = variance - jnp.sum(v**2, axis=0) + jnp.where(include_noise, noise, 0.0)
     return mean, jnp.maximum(var, MIN_VARIANCE)
 
 
@@ -169,8 +175,7 @@ def log_marginal_likelihood(theta, x, y, mask):
     y = jnp.where(post.mask, jnp.asarray(y, jnp.float64), 0.0)
     n = jnp.sum(post.mask)
     # the identity block of the padding adds log 1 = 0 to the determinant and 0 to the quadratic form
-    return (-0.5 * jnp.dot(y, post.alpha) - jnp.sum(jnp.log(jnp.diagonal(post.chol)))
-            - 0.5 * n * math.log(2.0 * math.pi))
+    return -0.5 * jnp.dot(y, post.alpha) - jnp.sum(jnp.log(jnp.diagonal(post.chol))) - 0.5 * n * math.log(2.0 * math.pi)
 
 
 # ------------------------------------------------------------------------------------------- fitting
@@ -213,8 +218,18 @@ def over_batch(fn, xs, batched: bool):
 
 
 @with_x64
-def fit(key, theta_start, x, y, mask, *, restarts: int = 5, max_iters: int = 1000, tol: float = 1e-5,
-        batched: bool | None = None):
+def fit(
+    key,
+    theta_start,
+    x,
+    y,
+    mask,
+    *,
+    restarts: int = 5,
+    max_iters: int = 1000,
+    tol: float = 1e-5,
+    batched: bool | None = None,
+):
     """Maximise the log marginal likelihood: L-BFGS from theta_start and from restarts - 1 random points
     (GPy's optimize_restarts also keeps the current parameters as its first start). Returns (theta, lml)
     of the best finite result; theta_start itself is kept if every run fails (a failed Cholesky gives NaN).
@@ -226,8 +241,7 @@ def fit(key, theta_start, x, y, mask, *, restarts: int = 5, max_iters: int = 100
     def neg_lml(theta):
         return -log_marginal_likelihood(theta, x, y, mask)
 
-    starts = jnp.concatenate([jnp.asarray(theta_start, jnp.float64)[None],
-                              random_theta(key, (restarts - 1,))], axis=0)
+    starts = jnp.concatenate([jnp.asarray(theta_start, jnp.float64)[None], random_theta(key, (restarts - 1,))], axis=0)
     ends = over_batch(lambda t: _lbfgs(neg_lml, t, max_iters, tol), starts, batched)
     thetas = jnp.concatenate([starts[:1], ends], axis=0)
     lml = over_batch(lambda t: log_marginal_likelihood(t, x, y, mask), thetas, batched)

@@ -1,7 +1,7 @@
 """MEC-VAE, MISCO's task- and position-aware conditional VAE over 5x5 voxel bodies, as pure functions of Flax params.
 
-Architecture and initialisation follow the authors' code (`CVAE.py` in xh621/MISCO; see the project's
-misco-reference.md, section 1), not the paper's prose where the two disagree (reference section 8):
+Architecture and initialisation follow the authors' code (`CVAE.py` in xh621/MISCO; see
+docs/evogym.md#mec-vae), not the paper's prose where the two disagree (docs/evogym.md#paper-versus-code):
 
 * task embedding `emb_y` (T x 128, U[0, 1)); Y_t = emb_y[t];
 * prior `prior`: 128 -> 128 -> 128 -> 128 -> (loc 128, scale = exp(linear) 128), a diagonal std;
@@ -40,6 +40,7 @@ an ordinary argument and a different config compiles a different program):
     make_update(config, optimizer=None) -> update(params, opt_state, key, bodies, task_ids, weights=None)
     param_count(params); block_param_counts(params) (one-hot encoding: misco_jax.bodies.one_hot)
 """
+
 from __future__ import annotations
 
 import math
@@ -100,13 +101,25 @@ class MECVAEConfig:
     voxel_dim: int = struct.field(pytree_node=False, default=64)
 
     def __post_init__(self):
-        choices = {"variant": VARIANTS, "nca_update": NCA_UPDATES, "attention_mask": ATTENTION_MASKS,
-                   "kl": KL_ESTIMATORS}
+        choices = {
+            "variant": VARIANTS,
+            "nca_update": NCA_UPDATES,
+            "attention_mask": ATTENTION_MASKS,
+            "kl": KL_ESTIMATORS,
+        }
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"MECVAEConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        for name in ("num_tasks", "nca_steps", "attention_layers", "attention_heads", "task_dim", "latent_dim",
-                     "pos_dim", "voxel_dim"):
+        for name in (
+            "num_tasks",
+            "nca_steps",
+            "attention_layers",
+            "attention_heads",
+            "task_dim",
+            "latent_dim",
+            "pos_dim",
+            "voxel_dim",
+        ):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"MECVAEConfig.{name} must be a positive integer, got {value!r}")
@@ -299,8 +312,7 @@ class MECVAE(nn.Module):
         self.prior = MLP(c.hidden, c.latent_dim, two_heads=True)
         self.phi = MLP(c.hidden, c.voxel_dim)
         if c.variant == "nca":
-            scanned = nn.scan(NCAStep, variable_broadcast="params", split_rngs={"params": False},
-                              length=c.nca_steps)
+            scanned = nn.scan(NCAStep, variable_broadcast="params", split_rngs={"params": False}, length=c.nca_steps)
             self.nca = scanned(hidden=c.nca_hidden, update=c.nca_update)
         elif c.variant == "attention":
             self.attention = [TorchMultiheadAttention(c.attention_heads) for _ in range(c.attention_layers)]
@@ -324,8 +336,13 @@ class MECVAE(nn.Module):
         batch = latents.shape[:-1]
         v = jnp.arange(NUM_VOXELS)
         pos = jnp.concatenate([self.emb_x[v // GRID], self.emb_x[v % GRID]], axis=-1)  # (25, 2 * pos_dim)
-        x = jnp.concatenate([jnp.broadcast_to(latents[..., None, :], batch + (NUM_VOXELS, c.latent_dim)),
-                             jnp.broadcast_to(pos, batch + pos.shape)], axis=-1)
+        x = jnp.concatenate(
+            [
+                jnp.broadcast_to(latents[..., None, :], batch + (NUM_VOXELS, c.latent_dim)),
+                jnp.broadcast_to(pos, batch + pos.shape),
+            ],
+            axis=-1,
+        )
         h = self.phi(x)  # (..., 25, voxel_dim)
         if c.variant == "nca":
             h, _ = self.nca(h.reshape(batch + (GRID, GRID, c.voxel_dim)), None)
@@ -424,8 +441,9 @@ def elbo_terms(params, key, bodies, task_ids, config: MECVAEConfig):
     if config.kl == "mc":
         kl = log_q - log_p
     else:
-        kl = jnp.sum(jnp.log(p_scale / q_scale) + (q_scale ** 2 + (q_loc - p_loc) ** 2) / (2.0 * p_scale ** 2)
-                     - 0.5, axis=-1)
+        kl = jnp.sum(
+            jnp.log(p_scale / q_scale) + (q_scale**2 + (q_loc - p_loc) ** 2) / (2.0 * p_scale**2) - 0.5, axis=-1
+        )
     return {"log_px": log_px, "log_p": log_p, "log_q": log_q, "kl": kl, "elbo": log_px - kl}
 
 
@@ -440,8 +458,9 @@ def elbo_loss(params, key, bodies, task_ids, config: MECVAEConfig, weights: Opti
     return -jnp.sum(elbo)
 
 
-def make_optimizer(learning_rate: float = 1e-4, b1: float = 0.95, b2: float = 0.999,
-                   eps: float = 1e-8) -> optax.GradientTransformation:
+def make_optimizer(
+    learning_rate: float = 1e-4, b1: float = 0.95, b2: float = 0.999, eps: float = 1e-8
+) -> optax.GradientTransformation:
     """The reference's optimiser: Adam, lr 1e-4, betas (0.95, 0.999), eps 1e-8, no decay, no clipping."""
     return optax.adam(learning_rate, b1=b1, b2=b2, eps=eps)
 

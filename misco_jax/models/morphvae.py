@@ -1,7 +1,7 @@
 """MorphVAE, the task-conditioned VAE baseline MISCO was built from, as pure functions of Flax params.
 
 Architecture and initialisation follow the authors' code (`MorphVAE/VAE.py` in WoodySJR/MorphVAE; see
-misco-reference.md section 6.4), with hidden layers [128, 128, 128] and ReLU:
+docs/evogym.md#morphvae), with hidden layers [128, 128, 128] and ReLU:
 
 * task embedding `emb_y`: Linear(T -> 128) on the one-hot task. It is a custom_mlp with no hidden layer,
   i.e. a single *output* layer, so it gets torch's default U(+-1/sqrt(T)) init (MEC-VAE's emb_y is instead
@@ -15,7 +15,7 @@ misco-reference.md section 6.4), with hidden layers [128, 128, 128] and ReLU:
 The layers are MEC-VAE's (`mecvae.MLP`, Pyro's custom_mlp init: hidden weights and biases N(0, 1e-3^2),
 output layers torch's default), so an untrained model's logits are nearly the decoder's output bias and
 generation 0 is close to i.i.d. per-voxel categoricals. The SS-VAE leftover `encoder_y` is never used
-and is not built. T = 3 gives 230,909 trainable parameters, the reference's count: emb_y 3*128 + 128 =
+and is not built. T = 3 gives 230,909 trainable parameters, the authors' count: emb_y 3*128 + 128 =
 512, prior 3 * 16,512 + 2 * 16,512 = 82,560, decoder 3 * 16,512 + 128 * 125 + 125 = 65,661, encoder
 (125 * 128 + 128) + 2 * 16,512 + 2 * 16,512 = 82,176. The published script hard-codes 3 inputs to emb_y;
 here it has `num_tasks` inputs, which is the same model for T = 3.
@@ -38,6 +38,7 @@ API (all pure; keys explicit; `config` is a leafless pytree, so `jax.jit(f)` tak
     make_update(config, optimizer=None) -> update(params, opt_state, key, bodies, task_ids, weights=None)
     block_param_counts(params); mecvae.param_count works on these params too
 """
+
 from __future__ import annotations
 
 from typing import Optional

@@ -1,8 +1,8 @@
 """A minimal GAN over 5x5 voxel bodies for the RoboGAN baseline (our own reading; RoboGAN has no public code).
 
-APPROXIMATION. RoboGAN (Hu et al., ICRA 2022) is known only from the papers (misco-reference.md section
-6.5): the network sizes, noise, loss and the handling of discrete outputs are unpublished. This module is
-the reference's suggested minimal re-implementation, and every choice below is ours:
+APPROXIMATION. RoboGAN (Hu et al., ICRA 2022) is known only from the papers (docs/evogym.md#robogan): the
+network sizes, noise, loss and the handling of discrete outputs are unpublished. This module is
+a minimal re-implementation, and every choice below is ours:
 
 * generator: z ~ N(0, I_32) -> 128 -> 128 -> 128 (ReLU) -> 125 logits, read as 25 x 5 categoricals; a
   body is drawn with the straight-through Gumbel-softmax: the forward value is the one-hot of
@@ -26,6 +26,7 @@ API (pure; keys explicit; `config` is a leafless pytree):
     discriminate(disc_params, onehot, config) -> (n,) logits
     discriminator_loss / generator_loss; make_optimizer(config); make_update(config, optimizer)
 """
+
 from __future__ import annotations
 
 import jax
@@ -126,8 +127,9 @@ def discriminate(disc_params, onehot, config: GANConfig):
 
 def discriminator_loss(disc_params, real, fake, config: GANConfig):
     """Mean of softplus(-D(real)) + softplus(D(fake)) (= binary cross-entropy with real 1, fake 0)."""
-    return (jnp.mean(jax.nn.softplus(-discriminate(disc_params, real, config)))
-            + jnp.mean(jax.nn.softplus(discriminate(disc_params, fake, config))))
+    return jnp.mean(jax.nn.softplus(-discriminate(disc_params, real, config))) + jnp.mean(
+        jax.nn.softplus(discriminate(disc_params, fake, config))
+    )
 
 
 def generator_loss(gen_params, disc_params, key, n: int, config: GANConfig):
@@ -151,15 +153,19 @@ def make_update(config: GANConfig, optimizer: optax.GradientTransformation | Non
         k_d, k_g = jax.random.split(key)
         n = real.shape[0]
         fake, _ = generate(params["generator"], k_d, n, config)
-        d_loss, d_grads = jax.value_and_grad(discriminator_loss)(params["discriminator"], real,
-                                                                 jax.lax.stop_gradient(fake), config)
+        d_loss, d_grads = jax.value_and_grad(discriminator_loss)(
+            params["discriminator"], real, jax.lax.stop_gradient(fake), config
+        )
         d_updates, d_opt = optimizer.update(d_grads, opt_state["discriminator"], params["discriminator"])
         disc = optax.apply_updates(params["discriminator"], d_updates)
         g_loss, g_grads = jax.value_and_grad(generator_loss)(params["generator"], disc, k_g, n, config)
         g_updates, g_opt = optimizer.update(g_grads, opt_state["generator"], params["generator"])
         gen = optax.apply_updates(params["generator"], g_updates)
-        return ({"generator": gen, "discriminator": disc}, {"generator": g_opt, "discriminator": d_opt},
-                (d_loss, g_loss))
+        return (
+            {"generator": gen, "discriminator": disc},
+            {"generator": g_opt, "discriminator": d_opt},
+            (d_loss, g_loss),
+        )
 
     return update
 

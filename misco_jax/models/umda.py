@@ -1,6 +1,6 @@
 """The "without VAE" ablation: an independent per-voxel multinomial (a UMDA) over 5x5 bodies, as pure functions.
 
-As coded (`Ablation_MISCO_A_without_VAE.py`; misco-reference.md section 4): generation 0 samples every
+As coded (`Ablation_MISCO_A_without_VAE.py`; docs/evogym.md#misco-b-and-ablations): generation 0 samples every
 voxel uniformly over the 5 materials; afterwards p(material | position) is set to the *raw* frequencies
 of a selected sample, with no smoothing towards the previous model and no Laplace prior, so a material
 that vanishes at a position never comes back. Version A selects that sample with the pool's A-B rule
@@ -9,6 +9,7 @@ generation (`fit_top_fraction`). The runs were single-task: one model per task.
 
 A model is `probs`, a (5, 5, 5) float32 array: probs[row, col, material]. Bodies are (..., 5, 5) int
 arrays of materials 0..4."""
+
 from __future__ import annotations
 
 from typing import Optional

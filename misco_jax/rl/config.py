@@ -1,4 +1,5 @@
 """PPO settings: static shapes in `PPOConfig`, numeric hyperparameters as data in `PPOHyperparams`."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -39,11 +40,19 @@ class PPOHyperparams:
 
     def validate(self) -> "PPOHyperparams":
         checks = {
-            "learning_rate": lambda v: v > 0, "lr_decay_updates": lambda v: v > 0, "adam_eps": lambda v: v > 0,
-            "clip_eps": lambda v: v > 0, "value_coef": lambda v: v >= 0, "entropy_coef": lambda v: v >= 0,
-            "gamma": lambda v: 0 < v <= 1, "gae_lambda": lambda v: 0 <= v <= 1,
-            "max_grad_norm": lambda v: v > 0, "obs_clip": lambda v: v > 0, "reward_clip": lambda v: v > 0,
-            "norm_eps": lambda v: v > 0, "bootstrap_truncation": lambda v: v in (0.0, 1.0),
+            "learning_rate": lambda v: v > 0,
+            "lr_decay_updates": lambda v: v > 0,
+            "adam_eps": lambda v: v > 0,
+            "clip_eps": lambda v: v > 0,
+            "value_coef": lambda v: v >= 0,
+            "entropy_coef": lambda v: v >= 0,
+            "gamma": lambda v: 0 < v <= 1,
+            "gae_lambda": lambda v: 0 <= v <= 1,
+            "max_grad_norm": lambda v: v > 0,
+            "obs_clip": lambda v: v > 0,
+            "reward_clip": lambda v: v > 0,
+            "norm_eps": lambda v: v > 0,
+            "bootstrap_truncation": lambda v: v in (0.0, 1.0),
         }
         for field, ok in checks.items():
             values = np.asarray(getattr(self, field), dtype=np.float64).ravel()
@@ -60,8 +69,9 @@ class PPOHyperparams:
             if v.ndim == 0:
                 v = np.full(population, float(v))
             if v.shape != (population,):
-                raise ValueError(f"PPO hyperparameter {f.name} must be a scalar or have shape ({population},), "
-                                 f"got {v.shape}")
+                raise ValueError(
+                    f"PPO hyperparameter {f.name} must be a scalar or have shape ({population},), got {v.shape}"
+                )
             out[f.name] = jnp.asarray(v)
         return PPOHyperparams(**out)
 
@@ -89,15 +99,25 @@ class PPOConfig:
     physics: str = "fast"  # the simulator the controllers train in: "fast", or "exact" (EvoGym's bits)
 
     def __post_init__(self):
-        for name in ("num_envs", "num_steps", "num_minibatches", "update_epochs", "num_updates", "eval_interval",
-                     "final_episodes", "block_updates"):
+        for name in (
+            "num_envs",
+            "num_steps",
+            "num_minibatches",
+            "update_epochs",
+            "num_updates",
+            "eval_interval",
+            "final_episodes",
+            "block_updates",
+        ):
             value = getattr(self, name)
             if not isinstance(value, (int, np.integer)) or isinstance(value, bool) or value <= 0:
                 raise ValueError(f"PPOConfig.{name} must be a positive integer, got {value!r}")
         batch = self.num_envs * self.num_steps
         if batch % self.num_minibatches:
-            raise ValueError(f"PPOConfig.num_minibatches={self.num_minibatches} does not divide the rollout of "
-                             f"num_envs * num_steps = {batch} transitions")
+            raise ValueError(
+                f"PPOConfig.num_minibatches={self.num_minibatches} does not divide the rollout of "
+                f"num_envs * num_steps = {batch} transitions"
+            )
         if self.protocol not in PROTOCOLS:
             raise ValueError(f"PPOConfig.protocol must be one of {PROTOCOLS}, got {self.protocol!r}")
         if self.physics not in PHYSICS:
@@ -123,11 +143,6 @@ class PPOConfig:
         """Training env steps per body."""
         return self.num_updates * self.batch_size
 
-    def static_key(self) -> tuple:
-        """What the compiled programs depend on (hyperparameters are data and excluded)."""
-        return (self.num_envs, self.num_steps, self.num_minibatches, self.update_epochs, self.hidden_sizes,
-                self.block_length)
-
     def blocks(self) -> list[tuple[int, int, bool]]:
         """The host schedule: (first update, updates in block, evaluate after it) per compiled call.
 
@@ -149,4 +164,3 @@ class PPOConfig:
 def lr_at(hyper: PPOHyperparams, update) -> jnp.ndarray:
     """EvoGym v1's linear decay: lr0 * (1 - update / lr_decay_updates), set before each update."""
     return hyper.learning_rate * jnp.maximum(1.0 - update / hyper.lr_decay_updates, 0.0)
-

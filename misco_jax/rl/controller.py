@@ -10,6 +10,7 @@ Layout (format "misco-jax-controller-v1"), all float32 unless noted, unpadded an
 with d = EvoGym's observation size and n_act its action size (the body's actuator count).
 Acting: x = clip((obs - obs_mean) / sqrt(obs_var + obs_eps), -obs_clip, obs_clip) as float32, the tanh
 layers, a = x @ mean_w + mean_b, and the EvoGym action clip(a + 1, 0.6, 1.6)."""
+
 from __future__ import annotations
 
 import io
@@ -32,12 +33,16 @@ def export_controller(env, env_params, controller, body, *, obs_clip=10.0, obs_e
     obs_index = np.flatnonzero(np.asarray(env.obs_mask(env_params)))
     n_act = int(env_params.body.n_actuators)
     p = controller.params
-    out = {"format": np.asarray(FORMAT), "task": np.asarray(env.task_name),
-           "body": np.asarray(body, dtype=np.int64),
-           "obs_mean": np.asarray(controller.obs_rms.mean, np.float64)[obs_index],
-           "obs_var": np.asarray(controller.obs_rms.var, np.float64)[obs_index],
-           "obs_clip": np.float64(obs_clip), "obs_eps": np.float64(obs_eps),
-           "n_layers": np.int64(len(p["actor"]))}
+    out = {
+        "format": np.asarray(FORMAT),
+        "task": np.asarray(env.task_name),
+        "body": np.asarray(body, dtype=np.int64),
+        "obs_mean": np.asarray(controller.obs_rms.mean, np.float64)[obs_index],
+        "obs_var": np.asarray(controller.obs_rms.var, np.float64)[obs_index],
+        "obs_clip": np.float64(obs_clip),
+        "obs_eps": np.float64(obs_eps),
+        "n_layers": np.int64(len(p["actor"])),
+    }
     for trunk in ("actor", "critic"):
         for i, layer in enumerate(p[trunk]):
             w = np.asarray(layer["w"], np.float32)
@@ -81,8 +86,9 @@ class LoadedController:
     def _normalised(self, obs) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float64)
         if obs.shape != (self.obs_size,):
-            raise ValueError(f"observation must have shape ({self.obs_size},) for this {self.task} controller, "
-                             f"got {obs.shape}")
+            raise ValueError(
+                f"observation must have shape ({self.obs_size},) for this {self.task} controller, got {obs.shape}"
+            )
         if not np.all(np.isfinite(obs)):
             raise ValueError("observation contains NaN or inf")
         x = np.clip((obs - self.obs_mean) / np.sqrt(self.obs_var + self.obs_eps), -self.obs_clip, self.obs_clip)
@@ -105,20 +111,27 @@ class LoadedController:
         padded observation slots get zero weights and padded actions the rest length 1.0."""
         obs_index = np.flatnonzero(np.asarray(obs_mask))
         if obs_index.shape[0] != self.obs_size:
-            raise ValueError(f"the observation mask selects {obs_index.shape[0]} entries, this controller "
-                             f"expects {self.obs_size}")
+            raise ValueError(
+                f"the observation mask selects {obs_index.shape[0]} entries, this controller expects {self.obs_size}"
+            )
         size = np.asarray(obs_mask).shape[0]
         mean, var = np.zeros(size), np.ones(size)
         mean[obs_index], var[obs_index] = self.obs_mean, self.obs_var
         w0 = np.zeros((size, self.layers[0][0].shape[1]), np.float32)
         w0[obs_index] = self.layers[0][0]
         mean_w = np.zeros((self.mean_w.shape[0], action_size), np.float32)
-        mean_w[:, :self.action_size] = self.mean_w
+        mean_w[:, : self.action_size] = self.mean_w
         mean_b = np.zeros(action_size, np.float32)
-        mean_b[:self.action_size] = self.mean_b
-        return {"obs_mean": mean, "obs_scale": np.sqrt(var + self.obs_eps), "obs_clip": np.float64(self.obs_clip),
-                "layers": [(w0, self.layers[0][1])] + list(self.layers[1:]), "mean_w": mean_w, "mean_b": mean_b,
-                "action_live": np.arange(action_size) < self.action_size}
+        mean_b[: self.action_size] = self.mean_b
+        return {
+            "obs_mean": mean,
+            "obs_scale": np.sqrt(var + self.obs_eps),
+            "obs_clip": np.float64(self.obs_clip),
+            "layers": [(w0, self.layers[0][1])] + list(self.layers[1:]),
+            "mean_w": mean_w,
+            "mean_b": mean_b,
+            "action_live": np.arange(action_size) < self.action_size,
+        }
 
 
 @with_x64
@@ -172,7 +185,7 @@ def closed_loop_returns(env, env_params, controllers, reset_keys, max_steps: int
         obs_np = np.asarray(obs)
         actions = np.ones((population, env.action_size))
         for i, ctrl in enumerate(controllers):
-            actions[i, :n_act[i]] = ctrl(obs_np[i][masks[i]])
+            actions[i, : n_act[i]] = ctrl(obs_np[i][masks[i]])
         obs, state, reward, terminated, _ = step(state, actions, env_params)
         total += np.where(done, 0.0, np.asarray(reward))
         done |= np.asarray(terminated)

@@ -5,6 +5,7 @@ leading axis and export to numpy is trivial. Padded observation rows of the firs
 action columns of the mean head are zero at initialisation and never receive gradient (the inputs are
 masked to zero, and padded action dimensions are masked out of log-probabilities and entropy), so the
 real sub-network is exactly the one a non-padded implementation would train."""
+
 from __future__ import annotations
 
 import math
@@ -66,8 +67,9 @@ def init_policy(key, obs_mask, action_mask, hidden_sizes=(64, 64)) -> dict:
         layers = []
         for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
             mask = obs_mask if i == 0 else None
-            layers.append({"w": orthogonal(jax.random.fold_in(k, i), a, b, SQRT2, in_mask=mask),
-                           "b": jnp.zeros(b, jnp.float32)})
+            layers.append(
+                {"w": orthogonal(jax.random.fold_in(k, i), a, b, SQRT2, in_mask=mask), "b": jnp.zeros(b, jnp.float32)}
+            )
         return layers
 
     h = sizes[-1]

@@ -4,6 +4,7 @@ brax's `running_statistics` is not used: it starts from a zero count and normali
 to [1e-6, 1e6], while VecNormalize (which EvoGym v1's PPO uses) starts from mean 0, var 1 and a count
 of 1e-4 and divides by sqrt(var + 1e-8); early in training, when observations barely vary, the two
 give very different normalised inputs. Statistics are kept in float64, like VecNormalize's numpy."""
+
 from __future__ import annotations
 
 import jax.numpy as jnp

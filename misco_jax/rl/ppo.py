@@ -17,6 +17,7 @@ ikostrikov's code. brax is not used: importing its training code prints import f
 MuJoCo back ends, its `compute_gae` advantage output is a one-step TD of the lambda-returns (not GAE
 for lambda < 1), its distributions have no masks for padded action dimensions, and its normaliser
 differs from VecNormalize (see normalize.py)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -39,8 +40,16 @@ from misco_jax.sharding import AXIS, shard_batch, split_over_devices, to_host
 from misco_jax.sim.numerics import with_x64
 
 NO_EVAL, PERIODIC_EVAL, FORCED_EVAL = 0, 1, 2
-METRICS = ("train_return", "train_episodes", "policy_loss", "value_loss", "entropy", "approx_kl",
-           "clip_fraction", "learning_rate")
+METRICS = (
+    "train_return",
+    "train_episodes",
+    "policy_loss",
+    "value_loss",
+    "entropy",
+    "approx_kl",
+    "clip_fraction",
+    "learning_rate",
+)
 
 
 @struct.dataclass
@@ -79,8 +88,11 @@ class TrainResult:
 
 
 def _optimizer(hyper: PPOHyperparams, lr) -> optax.GradientTransformation:
-    return optax.chain(optax.clip_by_global_norm(hyper.max_grad_norm), optax.scale_by_adam(eps=hyper.adam_eps),
-                       optax.scale_by_learning_rate(lr))
+    return optax.chain(
+        optax.clip_by_global_norm(hyper.max_grad_norm),
+        optax.scale_by_adam(eps=hyper.adam_eps),
+        optax.scale_by_learning_rate(lr),
+    )
 
 
 @with_x64
@@ -107,11 +119,21 @@ def init_learner(key, env: Env, env_params: EnvParams, hyper: PPOHyperparams, co
     obs_rms = update_rms(init_rms(obs.shape[-1:]), obs)  # VecNormalize.reset updates the statistics too
     zeros = jnp.zeros(config.num_envs, env.dtype)
     return LearnerState(
-        params=params, opt_state=opt_state, obs_rms=obs_rms, ret_rms=init_rms(()), returns=zeros,
-        env_state=env_state, obs=_normalised_obs(obs_rms, obs, obs_mask, hyper), episode_return=zeros,
-        episodes_done=jnp.int32(0), update=jnp.int32(0), key=k_run,
-        best_return=jnp.asarray(-jnp.inf, env.dtype), best=Controller(params, obs_rms),
-        contact_overflow=jnp.array(False))
+        params=params,
+        opt_state=opt_state,
+        obs_rms=obs_rms,
+        ret_rms=init_rms(()),
+        returns=zeros,
+        env_state=env_state,
+        obs=_normalised_obs(obs_rms, obs, obs_mask, hyper),
+        episode_return=zeros,
+        episodes_done=jnp.int32(0),
+        update=jnp.int32(0),
+        key=k_run,
+        best_return=jnp.asarray(-jnp.inf, env.dtype),
+        best=Controller(params, obs_rms),
+        contact_overflow=jnp.array(False),
+    )
 
 
 def _rollout(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyperparams, config: PPOConfig):
@@ -127,8 +149,8 @@ def _rollout(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyperp
         logp = nets.log_prob(mean, params["log_std"], action, act_mask)
         value = nets.value(params, obs_in)
         obs, env_state, reward, terminated, truncated, info = batched_step(
-            jax.random.split(k_env, config.num_envs), ls.env_state, _env_action(action, act_mask, env.dtype),
-            env_params)
+            jax.random.split(k_env, config.num_envs), ls.env_state, _env_action(action, act_mask, env.dtype), env_params
+        )
         done = terminated | truncated
         obs = jnp.where(obs_mask, obs, 0.0)
         obs_rms = update_rms(ls.obs_rms, obs)
@@ -136,18 +158,25 @@ def _rollout(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyperp
         returns = ls.returns * hyper.gamma + reward
         ret_rms = update_rms(ls.ret_rms, returns)
         train_reward = scale_reward(ret_rms, reward, hyper.reward_clip, hyper.norm_eps)
-        final_value = nets.value(params, _normalised_obs(obs_rms, info["final_obs"], obs_mask, hyper))
+        final_value = nets.value(params, _normalised_obs(obs_rms, info["final_observation"], obs_mask, hyper))
         train_reward = train_reward + hyper.bootstrap_truncation * hyper.gamma * truncated * final_value
         episode_return = ls.episode_return + reward
         ret_sum = ret_sum + jnp.sum(jnp.where(done, episode_return, 0.0))
         ret_count = ret_count + jnp.sum(done, dtype=jnp.int32)
         ls = ls.replace(
-            obs_rms=obs_rms, ret_rms=ret_rms, returns=jnp.where(done, 0.0, returns), env_state=env_state,
-            obs=next_obs, episode_return=jnp.where(done, 0.0, episode_return),
-            episodes_done=ls.episodes_done + jnp.sum(done, dtype=jnp.int32), key=key,
-            contact_overflow=ls.contact_overflow | jnp.any(info["contact_overflow"]))
-        transition = dict(obs=obs_in, action=action, logp=logp, value=value,
-                          reward=train_reward.astype(jnp.float32), done=done)
+            obs_rms=obs_rms,
+            ret_rms=ret_rms,
+            returns=jnp.where(done, 0.0, returns),
+            env_state=env_state,
+            obs=next_obs,
+            episode_return=jnp.where(done, 0.0, episode_return),
+            episodes_done=ls.episodes_done + jnp.sum(done, dtype=jnp.int32),
+            key=key,
+            contact_overflow=ls.contact_overflow | jnp.any(info["contact_overflow"]),
+        )
+        transition = dict(
+            obs=obs_in, action=action, logp=logp, value=value, reward=train_reward.astype(jnp.float32), done=done
+        )
         return (ls, ret_sum, ret_count), transition
 
     zero = jnp.zeros((), env.dtype)
@@ -181,13 +210,18 @@ def _loss(params, batch, act_mask, hyper: PPOHyperparams):
     policy_loss = -jnp.mean(jnp.minimum(ratio * adv, jnp.clip(ratio, 1.0 - clip, 1.0 + clip) * adv))
     value = nets.value(params, batch["obs"])
     value_clipped = batch["value"] + jnp.clip(value - batch["value"], -clip, clip)
-    value_loss = 0.5 * jnp.mean(jnp.maximum(jnp.square(value - batch["return"]),
-                                            jnp.square(value_clipped - batch["return"])))
+    value_loss = 0.5 * jnp.mean(
+        jnp.maximum(jnp.square(value - batch["return"]), jnp.square(value_clipped - batch["return"]))
+    )
     ent = nets.entropy(params["log_std"], act_mask)
     loss = value_loss * hyper.value_coef + policy_loss - ent * hyper.entropy_coef
-    stats = dict(policy_loss=policy_loss, value_loss=value_loss, entropy=ent,
-                 approx_kl=jnp.mean((ratio - 1.0) - log_ratio),
-                 clip_fraction=jnp.mean((jnp.abs(ratio - 1.0) > clip).astype(jnp.float32)))
+    stats = dict(
+        policy_loss=policy_loss,
+        value_loss=value_loss,
+        entropy=ent,
+        approx_kl=jnp.mean((ratio - 1.0) - log_ratio),
+        clip_fraction=jnp.mean((jnp.abs(ratio - 1.0) > clip).astype(jnp.float32)),
+    )
     return loss, stats
 
 
@@ -204,9 +238,17 @@ def update_learner(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPO
     returns = lambda_returns(traj["reward"], traj["value"], done, last_value, gamma, lam)
     advantage = returns - traj["value"]
     advantage = (advantage - jnp.mean(advantage)) / (jnp.std(advantage, ddof=1) + 1e-5)
-    flat = jax.tree.map(lambda x: x.reshape((config.batch_size,) + x.shape[2:]),
-                        dict(obs=traj["obs"], action=traj["action"], logp=traj["logp"], value=traj["value"],
-                             advantage=advantage, **{"return": returns}))
+    flat = jax.tree.map(
+        lambda x: x.reshape((config.batch_size,) + x.shape[2:]),
+        dict(
+            obs=traj["obs"],
+            action=traj["action"],
+            logp=traj["logp"],
+            value=traj["value"],
+            advantage=advantage,
+            **{"return": returns},
+        ),
+    )
     optimizer = _optimizer(hp32, lr)
     grad_fn = jax.grad(_loss, has_aux=True)
 
@@ -222,18 +264,23 @@ def update_learner(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPO
         return jax.lax.scan(minibatch_step, carry, order)
 
     key, k_epochs = jax.random.split(ls.key)
-    (params, opt_state), stats = jax.lax.scan(epoch, (ls.params, ls.opt_state),
-                                              jax.random.split(k_epochs, config.update_epochs))
+    (params, opt_state), stats = jax.lax.scan(
+        epoch, (ls.params, ls.opt_state), jax.random.split(k_epochs, config.update_epochs)
+    )
     metrics = {k: jnp.mean(v) for k, v in stats.items()}
-    metrics.update(train_return=jnp.where(ret_count > 0, ret_sum / jnp.maximum(ret_count, 1), jnp.nan),
-                   train_episodes=ret_count, learning_rate=lr)
+    metrics.update(
+        train_return=jnp.where(ret_count > 0, ret_sum / jnp.maximum(ret_count, 1), jnp.nan),
+        train_episodes=ret_count,
+        learning_rate=lr,
+    )
     ls = ls.replace(params=params, opt_state=opt_state, update=ls.update + 1, key=key)
     return ls, {k: metrics[k].astype(jnp.float32) for k in METRICS}
 
 
 @with_x64
-def evaluate(controller: Controller, env: Env, env_params: EnvParams, key, hyper: PPOHyperparams,
-             skip=False) -> jnp.ndarray:
+def evaluate(
+    controller: Controller, env: Env, env_params: EnvParams, key, hyper: PPOHyperparams, skip=False
+) -> jnp.ndarray:
     """Return of one deterministic episode (the Gaussian mean, frozen observation statistics, raw reward).
 
     With `skip` true the episode is not run (the return is 0): under vmap, a member whose evaluation
@@ -267,8 +314,16 @@ def _evaluate_and_track(ls: LearnerState, env: Env, env_params: EnvParams, hyper
 
 
 @with_x64
-def run_block(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyperparams, eval_key, n_active,
-              eval_mode, config: PPOConfig):
+def run_block(
+    ls: LearnerState,
+    env: Env,
+    env_params: EnvParams,
+    hyper: PPOHyperparams,
+    eval_key,
+    n_active,
+    eval_mode,
+    config: PPOConfig,
+):
     """config.block_length scan steps, of which the first n_active update; then an evaluation if asked.
 
     n_active and eval_mode must not be batched (vmap them with in_axes=None): the conds then stay
@@ -276,13 +331,17 @@ def run_block(ls: LearnerState, env: Env, env_params: EnvParams, hyper: PPOHyper
     nan_metrics = {k: jnp.full((), jnp.nan, jnp.float32) for k in METRICS}
 
     def step(ls, i):
-        return jax.lax.cond(i < n_active, lambda s: update_learner(s, env, env_params, hyper, config),
-                            lambda s: (s, nan_metrics), ls)
+        return jax.lax.cond(
+            i < n_active, lambda s: update_learner(s, env, env_params, hyper, config), lambda s: (s, nan_metrics), ls
+        )
 
     ls, metrics = jax.lax.scan(step, ls, jnp.arange(config.block_length))
-    ls, score = jax.lax.cond(eval_mode > NO_EVAL,
-                             lambda s: _evaluate_and_track(s, env, env_params, hyper, eval_key, eval_mode),
-                             lambda s: (s, jnp.full((), jnp.nan, env.dtype)), ls)
+    ls, score = jax.lax.cond(
+        eval_mode > NO_EVAL,
+        lambda s: _evaluate_and_track(s, env, env_params, hyper, eval_key, eval_mode),
+        lambda s: (s, jnp.full((), jnp.nan, env.dtype)),
+        ls,
+    )
     return ls, metrics, score
 
 
@@ -305,8 +364,13 @@ def _schedule(config: PPOConfig):
     """Per block of config.blocks(): updates that run (n_active) and the evaluation mode."""
     blocks = config.blocks()
     n_active = np.array([n for _, n, _ in blocks], np.int32)
-    modes = np.array([FORCED_EVAL if i == len(blocks) - 1 else (PERIODIC_EVAL if at_eval else NO_EVAL)
-                      for i, (_, _, at_eval) in enumerate(blocks)], np.int32)
+    modes = np.array(
+        [
+            FORCED_EVAL if i == len(blocks) - 1 else (PERIODIC_EVAL if at_eval else NO_EVAL)
+            for i, (_, _, at_eval) in enumerate(blocks)
+        ],
+        np.int32,
+    )
     return n_active, modes
 
 
@@ -321,21 +385,26 @@ def _population_programs(env: Env, config: PPOConfig, mesh=None):
 
     def init(keys, env_params, hyper):
         return jax.vmap(lambda k, p, h: init_learner(k, env, p, h, config), in_axes=(0, axes, 0))(
-            keys, env_params, hyper)
+            keys, env_params, hyper
+        )
 
     def block(ls, env_params, hyper, eval_keys, n_active, eval_mode):
-        return jax.vmap(lambda s, p, h, k: run_block(s, env, p, h, k, n_active, eval_mode, config),
-                        in_axes=(0, axes, 0, 0))(ls, env_params, hyper, eval_keys)
+        return jax.vmap(
+            lambda s, p, h, k: run_block(s, env, p, h, k, n_active, eval_mode, config), in_axes=(0, axes, 0, 0)
+        )(ls, env_params, hyper, eval_keys)
 
     def fin(ls, env_params, hyper, eval_keys):
         return jax.vmap(lambda s, p, h, k: finish(s, env, p, h, k, config), in_axes=(0, axes, 0, 0))(
-            ls, env_params, hyper, eval_keys)
+            ls, env_params, hyper, eval_keys
+        )
 
     if mesh is None:
         return init, block, fin
-    return (split_over_devices(init, (0, axes, 0), mesh),
-            split_over_devices(block, (0, axes, 0, 0, None, None), mesh),
-            split_over_devices(fin, (0, axes, 0, 0), mesh))
+    return (
+        split_over_devices(init, (0, axes, 0), mesh),
+        split_over_devices(block, (0, axes, 0, 0, None, None), mesh),
+        split_over_devices(fin, (0, axes, 0, 0), mesh),
+    )
 
 
 def _padded(args, axes, mesh):
@@ -356,6 +425,7 @@ def _padded(args, axes, mesh):
             # population runs no program of its own per leaf shape (79 of them in a MISCO process)
             x = np.asarray(x)
             return np.concatenate([x, np.repeat(x[:1], extra, axis=0)])
+
         return jax.tree.map(one, subtree)
 
     return jax.tree.map(pad, axes, args, is_leaf=lambda x: x is None)
@@ -416,9 +486,16 @@ def make_train(env: Env, config: PPOConfig, *, progress=None, mesh=None):
         controllers, fitness, final_return = fin(ls, env_params, hyper, eval_keys)
         # curves: {name: (blocks, B, block_length)} -> (B, num_updates) of the real updates
         metrics = {k: jnp.moveaxis(v, 0, 1).reshape(population, -1)[:, keep] for k, v in curves.items()}
-        return dict(controllers=controllers, fitness=fitness, final_return=final_return,
-                    eval_return=jnp.moveaxis(scores[evaluated], 0, 1), episodes=ls.episodes_done,
-                    contact_overflow=ls.contact_overflow, learner=ls, **metrics)
+        return dict(
+            controllers=controllers,
+            fitness=fitness,
+            final_return=final_return,
+            eval_return=jnp.moveaxis(scores[evaluated], 0, 1),
+            episodes=ls.episodes_done,
+            contact_overflow=ls.contact_overflow,
+            learner=ls,
+            **metrics,
+        )
 
     if mesh is not None:
         population_fn = split_over_devices(population_fn, (0, axes, 0), mesh)
@@ -470,10 +547,12 @@ class PopulationTrainer:
         keys, env_params, hyper = self._place(keys, env_params, hyper)
         ls_shape = jax.eval_shape(self.init, keys, env_params, hyper)
         i32 = jnp.int32(0)
-        self._compiled = (signature,
-                          self.init.lower(keys, env_params, hyper).compile(),
-                          self.block.lower(ls_shape, env_params, hyper, keys, i32, i32).compile(),
-                          self.finish.lower(ls_shape, env_params, hyper, keys).compile())
+        self._compiled = (
+            signature,
+            self.init.lower(keys, env_params, hyper).compile(),
+            self.block.lower(ls_shape, env_params, hyper, keys, i32, i32).compile(),
+            self.finish.lower(ls_shape, env_params, hyper, keys).compile(),
+        )
         return time.perf_counter() - t0
 
     def _programs(self, keys, env_params, hyper):
@@ -505,9 +584,14 @@ class PopulationTrainer:
                 progress(n, ls)
         controllers, fitness, final_return = jax.tree.map(host, finish(ls, env_params, hyper, eval_keys))
         metrics = {k: np.concatenate([c[k] for c in curves], axis=1) for k in METRICS}
-        metrics.update(final_return=final_return, eval_updates=np.asarray(eval_updates),
-                       eval_return=np.stack(eval_scores, axis=1), episodes=host(ls.episodes_done),
-                       contact_overflow=host(ls.contact_overflow), env_steps=config.env_steps * population)
+        metrics.update(
+            final_return=final_return,
+            eval_updates=np.asarray(eval_updates),
+            eval_return=np.stack(eval_scores, axis=1),
+            episodes=host(ls.episodes_done),
+            contact_overflow=host(ls.contact_overflow),
+            env_steps=config.env_steps * population,
+        )
         return TrainResult(controllers=controllers, fitness=fitness, metrics=metrics)
 
 
@@ -538,8 +622,16 @@ def _member_keys(key, population: int):
 
 
 @with_x64
-def train(key, env: Env, bodies, config: PPOConfig = PPOConfig(), *, hyper: PPOHyperparams | None = None,
-          progress=None, mesh=None):
+def train(
+    key,
+    env: Env,
+    bodies,
+    config: PPOConfig = PPOConfig(),
+    *,
+    hyper: PPOHyperparams | None = None,
+    progress=None,
+    mesh=None,
+):
     """Train one PPO controller per body, all at once. Returns (controllers, fitness, metrics).
 
     bodies: a list of material grids, or EnvParams from env.make_batch_params. key: one PRNG key (split
@@ -560,8 +652,7 @@ def train(key, env: Env, bodies, config: PPOConfig = PPOConfig(), *, hyper: PPOH
 
 
 @with_x64
-def prepare(key, env: Env, bodies, config: PPOConfig = PPOConfig(), hyper: PPOHyperparams | None = None, *,
-            mesh=None):
+def prepare(key, env: Env, bodies, config: PPOConfig = PPOConfig(), hyper: PPOHyperparams | None = None, *, mesh=None):
     """Validate train()'s inputs: (trainer, (keys, env_params, hyper)) ready for trainer.run / .compile."""
     env_params = _population_params(env, bodies)
     population = int(env_params.body.point_mask.shape[0])

@@ -1,4 +1,5 @@
 """Host-side compilation of voxel grids into EvoGym's point/edge/cell topology (numpy, done once per body)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -10,7 +11,7 @@ from misco_jax.bodies import EMPTY, FIXED, H_ACT, RIGID, SOFT, V_ACT, has_actuat
 
 VOXEL = 0.1
 
-# spring constants of EvoGym's ObjectCreator (evogym-model.md §1.6)
+# spring constants of EvoGym's ObjectCreator (docs/evogym.md#stiffness)
 K_RIGID = 3e8 / 3.5
 K_ACT = 3e8 / 5
 K_SOFT = 3e8 / 6
@@ -63,7 +64,8 @@ class ObjectTopology:
         height = self.grid.shape[0]
         cx = self.point_offsets[:, 0].astype(np.float64)
         ry = self.point_offsets[:, 1].astype(np.float64)
-        # the order of operations is EvoGym's: it decides exact touching contacts at t = 0 (model §1.3)
+        # the order of operations is EvoGym's: it decides exact touching contacts at t = 0
+        # (docs/evogym.md#points-and-placement)
         px = (VOXEL * x) + cx * VOXEL
         py = ((VOXEL * y) + height * VOXEL) - ry * VOXEL
         return np.stack([px, py], axis=1)
@@ -92,7 +94,8 @@ def _find(parent: list[int], i: int) -> int:
 
 
 def compile_object(grid: np.ndarray, connections: Iterable[tuple[int, int]] | None = None) -> ObjectTopology:
-    """Build EvoGym's topology for one object grid (model §1.2–§1.8, §2.1, §3.6)."""
+    """Build EvoGym's topology for one object grid (docs/evogym.md, "Objects and connections" to
+    "Surfaces", "Actuation" and "Length clamps")."""
     grid = np.asarray(grid, dtype=np.int64)
     h, w = grid.shape
     conn = full_connectivity(grid) if connections is None else {tuple(sorted(p)) for p in connections}
@@ -136,7 +139,7 @@ def compile_object(grid: np.ndarray, connections: Iterable[tuple[int, int]] | No
                 offsets.append((c + dc, r + dr))
             cell_points[i, k] = point_of_class[root]
 
-    # side edges in scan order top, bottom, left, right; shared sides are reused (model §1.4)
+    # side edges in scan order top, bottom, left, right; shared sides are reused (docs/evogym.md#edges)
     edges: list[tuple[int, int]] = []
     rest: list[float] = []
     cell_sides = np.full((len(cells), 4), -1, dtype=np.int64)
@@ -164,7 +167,8 @@ def compile_object(grid: np.ndarray, connections: Iterable[tuple[int, int]] | No
         edges.append((p[TL], p[BR]))
         rest += [DIAG_LENGTH, DIAG_LENGTH]
 
-    # stiffness: sides start rigid and are overwritten in row-major order by soft/actuator cells (§1.6)
+    # stiffness: sides start rigid and are overwritten in row-major order by soft/actuator cells
+    # (docs/evogym.md#stiffness)
     stiffness = np.full(len(edges), K_RIGID)
     diag_k = {RIGID: K_RIGID / 2, SOFT: K_SOFT / 4, H_ACT: K_ACT / 2, V_ACT: K_ACT / 2, FIXED: K_RIGID / 2}
     for i, (r, c) in enumerate(cells):
@@ -173,7 +177,7 @@ def compile_object(grid: np.ndarray, connections: Iterable[tuple[int, int]] | No
             stiffness[cell_sides[i]] = K_SOFT
         elif m in (H_ACT, V_ACT):
             stiffness[cell_sides[i]] = K_ACT
-        stiffness[n_sides + 2 * i: n_sides + 2 * i + 2] = diag_k[int(m)]
+        stiffness[n_sides + 2 * i : n_sides + 2 * i + 2] = diag_k[int(m)]
 
     side_surface = np.zeros((len(cells), 4), dtype=bool)
     for i, (r, c) in enumerate(cells):
@@ -228,7 +232,8 @@ def compile_object(grid: np.ndarray, connections: Iterable[tuple[int, int]] | No
 def rigid_waves(items: np.ndarray) -> np.ndarray:
     """Wave number of each sequential rigid-clamp item; items of one wave touch disjoint points.
 
-    Running the waves in order, each vectorised, is bit-identical to EvoGym's sequential loop (§4.9)."""
+    Running the waves in order, each vectorised, is bit-identical to EvoGym's sequential loop
+    (docs/evogym.md#length-clamps)."""
     last: dict[int, int] = {}
     waves = np.zeros(len(items), dtype=np.int64)
     for j, (a, b) in enumerate(items):
@@ -255,8 +260,10 @@ def as_body_grid(body, capacity: Sequence[int] = (5, 5), require_actuator: bool 
         raise ValueError(f"body must have at least one row and one column, got shape {arr.shape}")
     cap_h, cap_w = int(capacity[0]), int(capacity[1])
     if arr.shape[0] > cap_h or arr.shape[1] > cap_w:
-        raise ValueError(f"body of shape {arr.shape} is larger than the capacity {cap_h}x{cap_w}; "
-                         f"build the environment with a larger capacity")
+        raise ValueError(
+            f"body of shape {arr.shape} is larger than the capacity {cap_h}x{cap_w}; "
+            f"build the environment with a larger capacity"
+        )
     if arr.dtype == bool or not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
         raise ValueError(f"body materials must be integers (or floats holding whole numbers), got dtype {arr.dtype}")
     if np.issubdtype(arr.dtype, np.floating):
@@ -268,8 +275,10 @@ def as_body_grid(body, capacity: Sequence[int] = (5, 5), require_actuator: bool 
     grid = arr.astype(np.int64)
     bad = grid[(grid < EMPTY) | (grid > V_ACT)]
     if bad.size:
-        raise ValueError(f"body materials must be in 0..4 (0 empty, 1 rigid, 2 soft, 3 horizontal actuator, "
-                         f"4 vertical actuator); found {int(bad[0])}")
+        raise ValueError(
+            f"body materials must be in 0..4 (0 empty, 1 rigid, 2 soft, 3 horizontal actuator, "
+            f"4 vertical actuator); found {int(bad[0])}"
+        )
     if not is_connected(grid):
         raise ValueError("body is not connected: its non-empty voxels must form one 4-connected component")
     if require_actuator and not has_actuator(grid):

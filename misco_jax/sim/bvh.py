@@ -13,6 +13,7 @@ iteration order of `std::unordered_set<int>` (the surface cells and each node's 
 `StdUnorderedSet` reproduces libstdc++'s hashtable: its buckets, its rehash policy and where an insert
 lands in its single forward list. Checked against g++ 12's libstdc++ on random insert/erase sequences
 (DEVELOPERS.md, "Parity")."""
+
 from __future__ import annotations
 
 import bisect
@@ -21,16 +22,157 @@ import dataclasses
 import numpy as np
 
 # libstdc++'s __prime_list (hashtable-aux.cc), as far as any object here needs (a set of < 10^6 ints)
-_PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97,
-           103, 109, 113, 127, 137, 139, 149, 157, 167, 179, 193, 199, 211, 227, 241, 257, 277, 293, 313,
-           337, 359, 383, 409, 439, 467, 503, 541, 577, 619, 661, 709, 761, 823, 887, 953, 1031, 1109,
-           1193, 1289, 1381, 1493, 1613, 1741, 1879, 2029, 2179, 2357, 2549, 2753, 2971, 3209, 3469,
-           3739, 4027, 4349, 4703, 5087, 5503, 5953, 6427, 6949, 7517, 8123, 8783, 9497, 10273, 11113,
-           12011, 12983, 14033, 15173, 16411, 17749, 19183, 20753, 22447, 24281, 26267, 28411, 30727,
-           33223, 35933, 38873, 42043, 45481, 49201, 53201, 57557, 62233, 67307, 72817, 78779, 85229,
-           92203, 99733, 107897, 116731, 126271, 136607, 147793, 159871, 172933, 187091, 202409,
-           218971, 236897, 256279, 277261, 299951, 324503, 351061, 379787, 410857, 444487, 480881,
-           520241, 562841, 608903, 658753, 712697, 771049, 834181, 902483, 976369)
+_PRIMES = (
+    2,
+    3,
+    5,
+    7,
+    11,
+    13,
+    17,
+    19,
+    23,
+    29,
+    31,
+    37,
+    41,
+    43,
+    47,
+    53,
+    59,
+    61,
+    67,
+    71,
+    73,
+    79,
+    83,
+    89,
+    97,
+    103,
+    109,
+    113,
+    127,
+    137,
+    139,
+    149,
+    157,
+    167,
+    179,
+    193,
+    199,
+    211,
+    227,
+    241,
+    257,
+    277,
+    293,
+    313,
+    337,
+    359,
+    383,
+    409,
+    439,
+    467,
+    503,
+    541,
+    577,
+    619,
+    661,
+    709,
+    761,
+    823,
+    887,
+    953,
+    1031,
+    1109,
+    1193,
+    1289,
+    1381,
+    1493,
+    1613,
+    1741,
+    1879,
+    2029,
+    2179,
+    2357,
+    2549,
+    2753,
+    2971,
+    3209,
+    3469,
+    3739,
+    4027,
+    4349,
+    4703,
+    5087,
+    5503,
+    5953,
+    6427,
+    6949,
+    7517,
+    8123,
+    8783,
+    9497,
+    10273,
+    11113,
+    12011,
+    12983,
+    14033,
+    15173,
+    16411,
+    17749,
+    19183,
+    20753,
+    22447,
+    24281,
+    26267,
+    28411,
+    30727,
+    33223,
+    35933,
+    38873,
+    42043,
+    45481,
+    49201,
+    53201,
+    57557,
+    62233,
+    67307,
+    72817,
+    78779,
+    85229,
+    92203,
+    99733,
+    107897,
+    116731,
+    126271,
+    136607,
+    147793,
+    159871,
+    172933,
+    187091,
+    202409,
+    218971,
+    236897,
+    256279,
+    277261,
+    299951,
+    324503,
+    351061,
+    379787,
+    410857,
+    444487,
+    480881,
+    520241,
+    562841,
+    608903,
+    658753,
+    712697,
+    771049,
+    834181,
+    902483,
+    976369,
+)
 _FAST_BKT = (2, 2, 2, 3, 5, 5, 7, 7, 11, 11, 11, 11, 13, 13)
 
 
@@ -140,8 +282,8 @@ class BoxTree:
         anc_arr = np.zeros((n_cells, d), np.int64)
         bit_arr = np.zeros((n_cells, d), np.int64)
         for c, a in anc.items():
-            anc_arr[c, :len(a)] = a
-            bit_arr[c, :len(a)] = bits[c]
+            anc_arr[c, : len(a)] = a
+            bit_arr[c, : len(a)] = bits[c]
         return depth, anc_arr, bit_arr
 
     def boxes(self, leaf_lo: np.ndarray, leaf_hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -151,7 +293,7 @@ class BoxTree:
         for a, b in self.children:
             lo.append(np.minimum(lo[a], lo[b]))
             hi.append(np.maximum(hi[a], hi[b]))
-        return np.array(lo[self.n_leaves:]).reshape(-1, 2), np.array(hi[self.n_leaves:]).reshape(-1, 2)
+        return np.array(lo[self.n_leaves :]).reshape(-1, 2), np.array(hi[self.n_leaves :]).reshape(-1, 2)
 
 
 def _union_area(lo1, hi1, lo2, hi2) -> float:
@@ -177,8 +319,12 @@ def build_tree(cell_rc: np.ndarray, side_surface: np.ndarray, cell_lo: np.ndarra
         return index.get((r, c))
 
     for i, (r, c) in enumerate(rc):  # ObjectCreator's diagonal neighbours
-        for slot, (dr, dc), v, h in ((_TOP_LEFT, (-1, -1), _TOP, _LEFT), (_TOP_RIGHT, (-1, 1), _TOP, _RIGHT),
-                                     (_BOT_LEFT, (1, -1), _BOT, _LEFT), (_BOT_RIGHT, (1, 1), _BOT, _RIGHT)):
+        for slot, (dr, dc), v, h in (
+            (_TOP_LEFT, (-1, -1), _TOP, _LEFT),
+            (_TOP_RIGHT, (-1, 1), _TOP, _RIGHT),
+            (_BOT_LEFT, (1, -1), _BOT, _LEFT),
+            (_BOT_RIGHT, (1, 1), _BOT, _RIGHT),
+        ):
             via_v = nb[i, v] and nb[cell_at(r + dr, c), h]
             via_h = nb[i, h] and nb[cell_at(r, c + dc), v]
             nb[i, slot] = via_v or via_h
@@ -201,8 +347,12 @@ def build_tree(cell_rc: np.ndarray, side_surface: np.ndarray, cell_lo: np.ndarra
                 neighbors[i].insert(new_index[(r + dr, c + dc)])
         if len(neighbors[i]):
             continue
-        for slot, (dr, dc) in ((_TOP_LEFT, (-1, -1)), (_TOP_RIGHT, (-1, 1)), (_BOT_LEFT, (1, -1)),
-                               (_BOT_RIGHT, (1, 1))):
+        for slot, (dr, dc) in (
+            (_TOP_LEFT, (-1, -1)),
+            (_TOP_RIGHT, (-1, 1)),
+            (_BOT_LEFT, (1, -1)),
+            (_BOT_RIGHT, (1, 1)),
+        ):
             if nb[b, slot] and (r + dr, c + dc) in new_index:
                 neighbors[i].insert(new_index[(r + dr, c + dc)])
 
@@ -250,5 +400,8 @@ def build_tree(cell_rc: np.ndarray, side_surface: np.ndarray, cell_lo: np.ndarra
             neighbors[k].insert(new)
         neighbors.append(s)
         finished.append(False)
-    return BoxTree(leaf_cell=np.array(surface, np.int64),
-                   children=np.array(children, np.int64).reshape(-1, 2), root=len(finished) - 1)
+    return BoxTree(
+        leaf_cell=np.array(surface, np.int64),
+        children=np.array(children, np.int64).reshape(-1, 2),
+        root=len(finished) - 1,
+    )

@@ -14,6 +14,7 @@ What differs from `exact` is only how the floating point is evaluated (DEVELOPER
 The predicates whose sign decides a hit or an edge (the inside test's cross products, the segment
 crossing, the nearest side, the clamps' strain thresholds) are computed with the same formulas as
 `exact`, so they differ only where `exact`'s margin is at rounding level (a tie)."""
+
 from __future__ import annotations
 
 import functools
@@ -22,10 +23,32 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from misco_jax.sim.physics import (CONTACT_DAMPING, CONTACT_K, CONTACT_OFFSET, DRAG, DT, FRICTION_GAIN,
-                                   FRICTION_MU, GLOBAL_GAIN, GLOBAL_MAX, GLOBAL_MIN, GRAVITY, GROUND_FRICTION,
-                                   GROUND_K, PARALLEL_EPS, REACH_MARGIN, RELAX, RIGID_GAIN, RIGID_MAX, RIGID_MIN,
-                                   SUBSTEPS, SimState, actuation_targets, packed_mask, take_ranks)
+from misco_jax.sim.physics import (
+    CONTACT_DAMPING,
+    CONTACT_K,
+    CONTACT_OFFSET,
+    DRAG,
+    DT,
+    FRICTION_GAIN,
+    FRICTION_MU,
+    GLOBAL_GAIN,
+    GLOBAL_MAX,
+    GLOBAL_MIN,
+    GRAVITY,
+    GROUND_FRICTION,
+    GROUND_K,
+    PARALLEL_EPS,
+    REACH_MARGIN,
+    RELAX,
+    RIGID_GAIN,
+    RIGID_MAX,
+    RIGID_MIN,
+    SUBSTEPS,
+    SimState,
+    actuation_targets,
+    packed_mask,
+    take_ranks,
+)
 from misco_jax.sim.lattice import LatticeTables
 from misco_jax.sim.numerics import cross, mul
 from misco_jax.sim.scene import Capacity, SimBody, Terrain
@@ -56,7 +79,7 @@ def _hits(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, hit_from, *, 
     # product's rounding error would give it either sign (Traverser-v0's stacked blocks)
     alpha, beta, gamma = cross(tl, tr), cross(tr, br), cross(br, tl)
     delta, eps = cross(tl, bl), cross(bl, br)
-    inside = (((gamma * alpha >= 0) & (gamma * beta >= 0)) | ((gamma * delta >= 0) & (gamma * eps >= 0)))
+    inside = ((gamma * alpha >= 0) & (gamma * beta >= 0)) | ((gamma * delta >= 0) & (gamma * eps >= 0))
     hit = pvalid[:, None] & ~shared & inside  # (K1, 4)
 
     hsel, n_hits = take_ranks(packed_mask(hit.reshape(-1)), contacts, hit_from)
@@ -69,7 +92,7 @@ def _hits(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, hit_from, *, 
     ra = r_pos[k]
     rb = jnp.roll(ra, -1, axis=1)
     surface = all_sides[r_cell[k]]  # (K2, 4)
-    # the probe edges: M's two sides at corner P (EvoGym's model §4.3), from P to its neighbours
+    # the probe edges: M's two sides at corner P (docs/evogym.md#narrow-phase), from P to its neighbours
     prev_c, next_c = (corner + 3) % 4, (corner + 1) % 4
     q_prev = jnp.sum(jnp.where((prev_c[:, None] == jnp.arange(4))[..., None], mp, 0.0), axis=1)
     q_next = jnp.sum(jnp.where((next_c[:, None] == jnp.arange(4))[..., None], mp, 0.0), axis=1)
@@ -104,7 +127,7 @@ def _hits(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, hit_from, *, 
     a_id = jnp.sum(jnp.where(bsel, rp, 0), axis=1)
     b_id = jnp.sum(jnp.where(jnp.roll(bsel, 1, axis=1), rp, 0), axis=1)
 
-    # penalty, damping and friction (model §4.4)
+    # penalty, damping and friction (docs/evogym.md#contact-force)
     e = _perp(eb - ea)
     norm = jnp.sqrt(_dot(e, e))
     n = e / jnp.where(norm > 0, norm, 1.0)[:, None]
@@ -139,8 +162,9 @@ def _resolve_inputs(cand, corners, cell_points, cell_sides, layout, terrain: Ter
     return packed_mask(cand), (cell_corners, all_cells, all_sides)
 
 
-def _first_chunk(cand, first, second, corners, cell_points, cell_sides, fd_vel, layout, terrain: Terrain,
-                 capacity: Capacity):
+def _first_chunk(
+    cand, first, second, corners, cell_points, cell_sides, fd_vel, layout, terrain: Terrain, capacity: Capacity
+):
     """One env's forces from its first `pairs / 2` candidate visits and their first `contacts` hits,
     with the active hit count and whether anything is left (more visits or hits)."""
     packed, tables = _resolve_inputs(cand, corners, cell_points, cell_sides, layout, terrain, fd_vel.dtype)
@@ -153,8 +177,9 @@ def _first_chunk(cand, first, second, corners, cell_points, cell_sides, fd_vel, 
     return acc, n_active, (n_total > h) | (n_hits > kh)
 
 
-def _resolve(cand, first, second, corners, cell_points, cell_sides, fd_vel, layout, terrain: Terrain,
-             capacity: Capacity):
+def _resolve(
+    cand, first, second, corners, cell_points, cell_sides, fd_vel, layout, terrain: Terrain, capacity: Capacity
+):
     """One env's contact forces (S, 2) and active hit count from its candidate leaf visits (mask, first
     and second cell ids over [moving cells | terrain cells]), in chunks of `pairs / 2` visits and
     `contacts` hits until every one is done, added in the order they are found."""
@@ -178,8 +203,9 @@ def _resolve(cand, first, second, corners, cell_points, cell_sides, fd_vel, layo
         acc, count = jax.lax.while_loop(lambda hc: hc[3], hits, (acc, count, batched, n_total >= 0))[:2]
         return acc, count, i + 1
 
-    acc, count, _ = jax.lax.while_loop(lambda carry: carry[2] * h < n_total, chunk,
-                                       (jnp.zeros_like(fd_vel), batched, batched))
+    acc, count, _ = jax.lax.while_loop(
+        lambda carry: carry[2] * h < n_total, chunk, (jnp.zeros_like(fd_vel), batched, batched)
+    )
     return acc, count
 
 
@@ -202,7 +228,6 @@ def _candidates(px, py, fl, pre, terrain: Terrain, layout, t: LatticeTables, cap
     """The batch's candidate leaf visits on batch-minor arrays with constant indices: cell boxes, the
     pairs' box and corner-in-box tests, the terrain window. Returns `_resolve`'s per-env inputs
     (batch-major), the self-collision count and the window spill flag."""
-    dtype = px.dtype
     cxs = jnp.where(fl.corner_extra, px[t.contact_x], px[t.contact_v])  # (Cd, 4, B)
     cys = jnp.where(fl.corner_extra, py[t.contact_x], py[t.contact_v])
     lox, hix, loy, hiy = cxs.min(1), cxs.max(1), cys.min(1), cys.max(1)  # (Cd, B)
@@ -210,12 +235,22 @@ def _candidates(px, py, fl, pre, terrain: Terrain, layout, t: LatticeTables, cap
     cd = lox.shape[0]
     iu, ju = t.pair_i, t.pair_j
     # dense over ordered cell pairs (broadcasts, no gathers), then the unordered pairs' entries
-    ov_all = ((lox[:, None] <= hix[None]) & (hix[:, None] >= lox[None]) & (loy[:, None] <= hiy[None])
-              & (hiy[:, None] >= loy[None]) & surf[:, None] & surf[None])  # (Cd, Cd, B)
+    ov_all = (
+        (lox[:, None] <= hix[None])
+        & (hix[:, None] >= lox[None])
+        & (loy[:, None] <= hiy[None])
+        & (hiy[:, None] >= loy[None])
+        & surf[:, None]
+        & surf[None]
+    )  # (Cd, Cd, B)
     m = REACH_MARGIN
     # some corner of cell i, not shared with j, in j's widened box: (Cd i, Cd j, B)
-    inside = ((cxs[:, :, None] >= (lox - m)[None, None]) & (cxs[:, :, None] <= (hix + m)[None, None])
-              & (cys[:, :, None] >= (loy - m)[None, None]) & (cys[:, :, None] <= (hiy + m)[None, None]))
+    inside = (
+        (cxs[:, :, None] >= (lox - m)[None, None])
+        & (cxs[:, :, None] <= (hix + m)[None, None])
+        & (cys[:, :, None] >= (loy - m)[None, None])
+        & (cys[:, :, None] <= (hiy + m)[None, None])
+    )
     r = jnp.any(inside & ~pre["shared"], axis=1)
     touch = ov_all & (r | jnp.swapaxes(r, 0, 1))
     flat = jnp.asarray(iu * cd + ju)
@@ -234,14 +269,21 @@ def _candidates(px, py, fl, pre, terrain: Terrain, layout, t: LatticeTables, cap
 
     def window(lay, y0, x0):
         at = (lay.astype(jnp.int32), y0 + win, x0 + win)
-        return (jax.lax.dynamic_slice(grid_box, at + (jnp.int32(0),), (1, win, win, 4))[0],
-                jax.lax.dynamic_slice(grid_id, at, (1, win, win))[0])
+        return (
+            jax.lax.dynamic_slice(grid_box, at + (jnp.int32(0),), (1, win, win, 4))[0],
+            jax.lax.dynamic_slice(grid_id, at, (1, win, win))[0],
+        )
 
     per_cell = jax.vmap(window, in_axes=(None, 0, 0))
     boxes, sid = jax.vmap(per_cell, in_axes=(0, 1, 1))(layout, ay, ax)  # (B, Cd, win, win, 4), (B, Cd, win, win)
     box = lambda x: _batch_major(x)[:, :, None, None]  # noqa: E731  (B, Cd, 1, 1)
-    ds = ((box(lox) <= boxes[..., 2]) & (box(hix) >= boxes[..., 0]) & (box(loy) <= boxes[..., 3])
-          & (box(hiy) >= boxes[..., 1]) & box(surf))
+    ds = (
+        (box(lox) <= boxes[..., 2])
+        & (box(hix) >= boxes[..., 0])
+        & (box(loy) <= boxes[..., 3])
+        & (box(hiy) >= boxes[..., 1])
+        & box(surf)
+    )
     b = ds.shape[0]
     ds, sid = ds.reshape(b, -1), sid.reshape(b, -1)  # (B, Cd * win^2) ordered (cell, y, x)
     sidc = jnp.maximum(sid, 0)
@@ -254,8 +296,9 @@ def _candidates(px, py, fl, pre, terrain: Terrain, layout, t: LatticeTables, cap
     same_ds = jnp.asarray(obj) == terrain.cell_object[sidc]
     dd = _batch_major(dd)
     forward = jnp.concatenate([dd, ds], axis=1)
-    cand = jnp.concatenate([forward, forward & jnp.concatenate([jnp.broadcast_to(same_dd, dd.shape), same_ds], axis=1)],
-                           axis=1)
+    cand = jnp.concatenate(
+        [forward, forward & jnp.concatenate([jnp.broadcast_to(same_dd, dd.shape), same_ds], axis=1)], axis=1
+    )
     first = np.concatenate([iu, np.repeat(np.arange(cd, dtype=np.int32), win * win)])
     first = jnp.asarray(np.concatenate([first, first]))
     second = jnp.concatenate([jnp.broadcast_to(jnp.asarray(ju), dd.shape), sidc + cd], axis=1)
@@ -278,8 +321,9 @@ def _terrain_grid(terrain: Terrain, win: int, dtype):
     empty = jnp.array([jnp.inf, jnp.inf, -jnp.inf, -jnp.inf], dtype)
     boxes = jnp.where((occ >= 0)[..., None], boxes, empty)
     pad = ((0, 0), (win, win), (win, win))
-    grid_box = jnp.concatenate([jnp.pad(boxes[..., k], pad, constant_values=empty[k])[..., None] for k in range(4)],
-                               axis=-1)
+    grid_box = jnp.concatenate(
+        [jnp.pad(boxes[..., k], pad, constant_values=empty[k])[..., None] for k in range(4)], axis=-1
+    )
     return grid_box, jnp.pad(occ, pad, constant_values=-1)
 
 
@@ -324,12 +368,12 @@ def _lattice_global_clamp(px, py, fl, t):
     dx, dy, length, safe = _lengths(px, py, fl, t)
     rest = fl.edge_rest
     strain = length / rest
-    excess = jnp.where(strain > GLOBAL_MAX, length - GLOBAL_MAX * rest,
-                       jnp.where(strain < GLOBAL_MIN, length - GLOBAL_MIN * rest, 0.0))
+    excess = jnp.where(
+        strain > GLOBAL_MAX, length - GLOBAL_MAX * rest, jnp.where(strain < GLOBAL_MIN, length - GLOBAL_MIN * rest, 0.0)
+    )
     f = GLOBAL_GAIN * jnp.where(fl.edge_live, excess / (safe * 2), 0.0)
     mobile = fl.slot_mobile
-    return (jnp.where(mobile, px + _to_slots(f * dx, fl, t), px),
-            jnp.where(mobile, py + _to_slots(f * dy, fl, t), py))
+    return (jnp.where(mobile, px + _to_slots(f * dx, fl, t), px), jnp.where(mobile, py + _to_slots(f * dy, fl, t), py))
 
 
 def _wave_tables(fl, t: LatticeTables):
@@ -383,8 +427,16 @@ def _batch_major(x):
     return jnp.moveaxis(x, -1, 0)
 
 
-def _substeps_batched(state: SimState, action, parts, terrain: Terrain, layout, t: LatticeTables,
-                      capacity: Capacity, substeps: int = SUBSTEPS):
+def _substeps_batched(
+    state: SimState,
+    action,
+    parts,
+    terrain: Terrain,
+    layout,
+    t: LatticeTables,
+    capacity: Capacity,
+    substeps: int = SUBSTEPS,
+):
     """env_substeps for a batch (leading axis B of state, action, body parts and layout; the terrain
     shared): the body's parts are (its FastBody, its surface-cell count, its point mask)."""
     lat, n_surface, point_mask = parts
@@ -482,21 +534,30 @@ def _merge_rule(batched, plain, n, in_batched, args, lead: int):
         out = jax.vmap(plain, in_axes=axes)(*args)
         return out, jax.tree.map(lambda _: True, out)
     pos = state.pos
-    inner = pos.shape[1:1 + lead] if b_state.pos else pos.shape[:lead]
+    inner = pos.shape[1 : 1 + lead] if b_state.pos else pos.shape[:lead]
 
     def flat(x, was):
         x = x if was else jnp.broadcast_to(x, (n,) + x.shape)
-        return x.reshape((-1,) + x.shape[1 + lead:])
+        return x.reshape((-1,) + x.shape[1 + lead :])
 
-    merged = [jax.tree.map(flat, x, b) for x, b in ((state, b_state), (action, b_action), (body, b_body),
-                                                    (layout, b_layout))]
+    merged = [
+        jax.tree.map(flat, x, b) for x, b in ((state, b_state), (action, b_action), (body, b_body), (layout, b_layout))
+    ]
     out = batched(merged[0], merged[1], merged[2], terrain, merged[3])
     out = jax.tree.map(lambda x: x.reshape((n,) + tuple(inner) + x.shape[1:]), out)
     return out, jax.tree.map(lambda _: True, out)
 
 
-def env_substeps(state: SimState, action, body: SimBody, terrain: Terrain, layout, tables: LatticeTables,
-                 capacity: Capacity, substeps: int = SUBSTEPS):
+def env_substeps(
+    state: SimState,
+    action,
+    body: SimBody,
+    terrain: Terrain,
+    layout,
+    tables: LatticeTables,
+    capacity: Capacity,
+    substeps: int = SUBSTEPS,
+):
     """`substeps` (30: one env step) substeps under one action on the lattice: (state, aborted,
     overflow), as `physics.env_substeps`. The state stays in EvoGym's point order; vmap runs the
     batched kernel."""

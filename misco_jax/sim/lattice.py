@@ -18,6 +18,7 @@ are no-ops, so the waves keep EvoGym's Gauss-Seidel order for every body.
 
 EvoGym's point order appears only at the boundary: `point_of_slot` and `slot_of_point` map states in
 and out once per env step."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -113,8 +114,14 @@ def robot_edges(h: int, w: int) -> tuple[dict, list]:
 
 def cell_edges(of: dict, r: int, c: int) -> dict:
     """Lattice edge of each side and diagonal of cell (r, c): keys TOP, RIGHT, BOTTOM, LEFT, 'dA', 'dB'."""
-    return {TOP: of[("h", r, c)], BOTTOM: of[("h", r + 1, c)], LEFT: of[("v", r, c)], RIGHT: of[("v", r, c + 1)],
-            "dA": of[("dA", r, c)], "dB": of[("dB", r, c)]}
+    return {
+        TOP: of[("h", r, c)],
+        BOTTOM: of[("h", r + 1, c)],
+        LEFT: of[("v", r, c)],
+        RIGHT: of[("v", r, c + 1)],
+        "dA": of[("dA", r, c)],
+        "dB": of[("dB", r, c)],
+    }
 
 
 def lattice_tables(spec: WorldSpec, capacity: Capacity) -> LatticeTables:
@@ -192,9 +199,30 @@ def lattice_tables(spec: WorldSpec, capacity: Capacity) -> LatticeTables:
     order = np.concatenate([np.nonzero(robot_pair)[0], np.nonzero(~robot_pair & ~obj_pair)[0], np.nonzero(obj_pair)[0]])
     iu, ju = iu[order].astype(np.int32), ju[order].astype(np.int32)
     n_robot_pairs = int(robot_pair.sum())
-    return LatticeTables(h, w, n_slots, n_robot_edges, ev, ex, term_edge, term_end, cell_v, cell_x,
-                         np.array(items, np.int32), wave_edge, wave_end, wave_mate_v, wave_mate_x, wave_item,
-                         contact_v, contact_x, cell_object, iu, ju, n_robot_pairs)
+    return LatticeTables(
+        h,
+        w,
+        n_slots,
+        n_robot_edges,
+        ev,
+        ex,
+        term_edge,
+        term_end,
+        cell_v,
+        cell_x,
+        np.array(items, np.int32),
+        wave_edge,
+        wave_end,
+        wave_mate_v,
+        wave_mate_x,
+        wave_item,
+        contact_v,
+        contact_x,
+        cell_object,
+        iu,
+        ju,
+        n_robot_pairs,
+    )
 
 
 def corner_extra(grid: np.ndarray) -> np.ndarray:
@@ -276,7 +304,7 @@ def fast_body_arrays(grid: np.ndarray, robot: ObjectTopology, arrays: dict, tabl
     for r in range(h):
         for c in range(w):
             if grid[r, c] == RIGID:
-                item_live[4 * (r * w + c): 4 * (r * w + c) + 4] = True
+                item_live[4 * (r * w + c) : 4 * (r * w + c) + 4] = True
     item_live[n_robot_items:] = True
     we = tables.wave_edge
     wj = np.where(we >= 0, tables.wave_end, 0)
@@ -309,11 +337,26 @@ def fast_body_arrays(grid: np.ndarray, robot: ObjectTopology, arrays: dict, tabl
     c_extra = np.zeros((ccells, 4), bool)
     c_extra[:cr] = extra
     return dict(
-        point_of_slot=point_of_slot, slot_of_point=slot_of_point, slot_live=slot_live, slot_mobile=slot_mobile,
-        edge_live=live, edge_rest=rest, edge_stiffness=stiff, edge_actuators=act, end_extra=end_extra,
-        term_w=term_w, wave_active=wave_active, wave_mate_extra=wave_mate_extra,
-        cell_points=cell_points, cell_surface=cell_surface, cell_side_surface=cell_side, cell_object=cell_object,
-        cell_shared=shared, corner_extra=c_extra, pair_unstable=unstable[ri, rj])
+        point_of_slot=point_of_slot,
+        slot_of_point=slot_of_point,
+        slot_live=slot_live,
+        slot_mobile=slot_mobile,
+        edge_live=live,
+        edge_rest=rest,
+        edge_stiffness=stiff,
+        edge_actuators=act,
+        end_extra=end_extra,
+        term_w=term_w,
+        wave_active=wave_active,
+        wave_mate_extra=wave_mate_extra,
+        cell_points=cell_points,
+        cell_surface=cell_surface,
+        cell_side_surface=cell_side,
+        cell_object=cell_object,
+        cell_shared=shared,
+        corner_extra=c_extra,
+        pair_unstable=unstable[ri, rj],
+    )
 
 
 def lattice_body(body, tables: LatticeTables, arrays: dict) -> FastBody:

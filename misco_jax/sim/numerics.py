@@ -4,9 +4,9 @@ EvoGym's simulator is compiled without fused multiply-adds, so every `a * b + c`
 CPU compiler always allows LLVM to contract a product that feeds an add into one FMA (one rounding)
 when the ISA has FMA (AVX2 and later), and no compile option of a single program turns that off; the
 flag `--xla_cpu_max_isa=AVX` does, but only for the whole process and only before JAX starts. Measured
-with FMA contraction, `parity.py --strict` is missed (the exact-touching drops by 2.6e-2, Catcher's
-package orientation at reset, Flipper's reward), so the simulator's own arithmetic is written so that
-LLVM has nothing to contract:
+with FMA contraction, strict parity (`python -m misco_jax.parity --level strict`) is missed (the
+exact-touching drops by 2.6e-2, Catcher's package orientation at reset, Flipper's reward), so the
+simulator's own arithmetic is written so that LLVM has nothing to contract:
 
 - `mul(a, b)` is `a * b + 0.0 * (a * b)`: where LLVM contracts it, it becomes fma(a, b, +-0) or
   fma(0, p, p), both exactly the rounded product; a later add then sees no bare multiply.
@@ -24,6 +24,7 @@ Float64 is explicit too: importing misco_jax leaves `jax_enable_x64` alone, and 
 64-bit types (the float64 simulator, the normalisers, the pool, the GP) runs inside `x64_scope()`
 through `with_x64`. JAX keys its trace and compile caches on the scope, and float64 arrays made in it
 stay float64 when a caller with x64 off passes them back in, even through the caller's own jit."""
+
 from __future__ import annotations
 
 import contextlib
@@ -41,10 +42,12 @@ def x64_scope(enabled: bool = True):
 
 def with_x64(fn):
     """`fn`, traced and run with JAX's 64-bit types on, whatever the caller's configuration."""
+
     @functools.wraps(fn)
     def wrapped(*args, **kwargs):
         with jax.enable_x64(True):
             return fn(*args, **kwargs)
+
     return wrapped
 
 
@@ -86,7 +89,7 @@ def cross(a, b):
 # glibc 2.36's sysdeps/ieee754/dbl-64/s_expm1.c and s_tanh.c (Sun's fdlibm), constants as there
 _LN2_HI = 6.93147180369123816490e-01
 _LN2_LO = 1.90821492927058770002e-10
-_INVLN2 = 1.44269504088896338700e+00
+_INVLN2 = 1.44269504088896338700e00
 _Q1 = -3.33333333333331316428e-02
 _Q2 = 1.58730158725481460165e-03
 _Q3 = -7.93650757867487942473e-05
@@ -148,7 +151,8 @@ def tanh(x):
 
     Against this machine's libm (glibc 2.36) it agreed on all but about 0.07 % of random arguments,
     which differ by at most 3 ulp, around |x| in 0.1..0.25: glibc selects an FMA build of expm1 on CPUs
-    with FMA (`expm1` is an IFUNC there), whose contractions are not reproduced here. XLA's float64 tanh differed from it on about half of all arguments, by up to 6 ulp."""
+    with FMA (`expm1` is an IFUNC there), whose contractions are not reproduced here. XLA's float64
+    tanh differed from it on about half of all arguments, by up to 6 ulp."""
     if x.dtype != jnp.float64:
         return jnp.tanh(x)
     hx = _high_word(x)
@@ -166,6 +170,7 @@ def c_library_tanh():
     """The C library's tanh through ctypes (for tests), or None where libm cannot be loaded."""
     import ctypes
     import ctypes.util
+
     name = ctypes.util.find_library("m")
     if name is None:
         return None

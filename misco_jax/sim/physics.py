@@ -1,4 +1,5 @@
 """EvoGym 2.0.0's mass-spring step (contact, RK4, clamps, instability) as pure, vmappable JAX functions."""
+
 from __future__ import annotations
 
 import jax
@@ -32,7 +33,7 @@ class SimState:
 
     pos: jnp.ndarray  # (Pm, 2)
     vel: jnp.ndarray  # (Pm, 2)
-    fd_vel: jnp.ndarray  # (Pm, 2) used only by object contact (model §3.7)
+    fd_vel: jnp.ndarray  # (Pm, 2) used only by object contact (docs/evogym.md#velocities-and-snapshots)
 
 
 def _perp(v):
@@ -53,7 +54,8 @@ def edge_accumulate(start: jnp.ndarray, values: jnp.ndarray, body: SimBody) -> j
 
 
 def actuation_targets(action: jnp.ndarray, body: SimBody) -> jnp.ndarray:
-    """Target length of every edge: L0 times the mean action of the actuators touching it (§2.2)."""
+    """Target length of every edge: L0 times the mean action of the actuators touching it
+    (docs/evogym.md#actuation)."""
     ids = body.edge_actuators
     valid = ids >= 0
     a = jnp.where(valid, action[jnp.maximum(ids, 0)], 0.0)
@@ -63,7 +65,7 @@ def actuation_targets(action: jnp.ndarray, body: SimBody) -> jnp.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------
-# contact (model §4): candidate cell pairs, compacted twice, then the narrow phase, in chunks
+# contact (docs/evogym.md#contact): candidate cell pairs, compacted twice, then the narrow phase, in chunks
 
 
 # the two sides of a cell meeting at each corner (TL: top, left; TR: top, right; BR: bottom, right;
@@ -148,14 +150,15 @@ def take_ranks(packed: tuple, size: int, start=0):
 
 
 def _narrow_phase(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, acc, hit_from, *, contacts: int):
-    """One chunk of the narrow phase (model §4; `contact_forces` builds the inputs): the leaf visits
-    (a, b) of EvoGym's tree walk, in the walk's order, each resolved in both directions, (a in b)
+    """One chunk of the narrow phase (docs/evogym.md#contact; `contact_forces` builds the inputs): the leaf
+    visits (a, b) of EvoGym's tree walk, in the walk's order, each resolved in both directions, (a in b)
     right before (b in a) as `resolve_object_collisions` does, and their corner hits of ranks
     hit_from .. hit_from + contacts - 1, scattered into the forces `acc`. Returns acc and the number
     of hits of these visits. Chunks run in order add every hit's forces in the same order as one
     chunk holding them all; empty slots add exact zeros."""
-    ids, forces, n_hits = hit_updates(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, hit_from,
-                                      contacts=contacts)
+    ids, forces, n_hits = hit_updates(
+        a, b, valid, cell_corners, all_cells, all_sides, fd_vel, hit_from, contacts=contacts
+    )
     # XLA-CPU's scatter applies its updates in order (a GPU's atomic scatter-add makes no promise of
     # order); terrain ids are >= pm and dropped
     return acc.at[ids].add(forces, mode="drop"), n_hits
@@ -207,7 +210,7 @@ def hit_updates(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, hit_fro
     a1 = _pick(m_pos, pa_slot)  # (K2, 2, 2)
     b1 = _pick(m_pos, pb_slot)
 
-    # segment test of each probe edge e1 against each candidate side e2 (model §4.3)
+    # segment test of each probe edge e1 against each candidate side e2 (docs/evogym.md#narrow-phase)
     d1 = b1 - a1  # (K2, 2, 2)
     d2 = rb - ra  # (K2, 4, 2)
     d1e, d2e = d1[:, :, None, :], d2[:, None, :, :]
@@ -219,8 +222,9 @@ def hit_updates(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, hit_fro
     crosses = (jnp.abs(det) >= PARALLEL_EPS) & (t >= 0) & (t <= 1) & (s >= 0) & (s <= 1)
     viable = surface & jnp.any(crosses, axis=1)  # (K2, 4)
     seg_len = jnp.sqrt(dot2(d2, d2))
-    dist = jnp.where(seg_len < 1e-6, 1000.0,
-                     jnp.abs(cross(d2, P[:, None, :] - ra)) / jnp.where(seg_len < 1e-6, 1.0, seg_len))
+    dist = jnp.where(
+        seg_len < 1e-6, 1000.0, jnp.abs(cross(d2, P[:, None, :] - ra)) / jnp.where(seg_len < 1e-6, 1.0, seg_len)
+    )
     # argmin over the 4 edges, first minimum winning ties, as an elementwise select chain: it fuses,
     # and unlike argmin's variadic reduction its lowering does not take a dtype from the process's x64
     # setting (argmin of float64 fails to lower in a jit called with x64 off)
@@ -236,13 +240,14 @@ def hit_updates(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, hit_fro
     a_id = _pick(r_p, best)
     b_id = _pick(r_p, (best + 1) % 4)
 
-    # penalty, damping and friction (model §4.4), in the C++ order of operations
+    # penalty, damping and friction (docs/evogym.md#contact-force), in the C++ order of operations
     n = _normalized(_perp(eb - ea))  # Edge::get_normal
     normal = mul(n * opaque(CONTACT_K, n), (CONTACT_OFFSET + depth)[:, None])
     n_mag = jnp.sqrt(dot2(normal, normal))
     # EvoGym's damping and friction directions normalise `Edge::get_normal` again, though it is
     # normalised already: the second division moves the last bit of about a third of all normals
     n = _normalized(n)
+
     def mobile_vel(ids):  # terrain points (ids >= pm) do not move
         return jnp.where((ids < pm)[:, None], fd_vel[jnp.minimum(ids, pm - 1)], 0.0)
 
@@ -266,8 +271,14 @@ def hit_updates(a, b, valid, cell_corners, all_cells, all_sides, fd_vel, hit_fro
     wa = w[:, None]
     # EvoGym adds each hit's forces as six updates, in this order: P += N + D_P, a -= N/2 + D_a/2,
     # b -= N/2 + D_b/2, then P += T, a -= T/2, b -= T/2
-    parts = [(normal + damp_p, wa), (normal / 2 + damp_a / 2, -wa), (normal / 2 + damp_b / 2, -wa),
-             (fric, wa), (fric / 2, -wa), (fric / 2, -wa)]
+    parts = [
+        (normal + damp_p, wa),
+        (normal / 2 + damp_a / 2, -wa),
+        (normal / 2 + damp_b / 2, -wa),
+        (fric, wa),
+        (fric / 2, -wa),
+        (fric / 2, -wa),
+    ]
     forces = jnp.stack([jnp.where(live, s * v, 0.0) for v, s in parts], 1).reshape(-1, 2)
     ids = jnp.stack([pid, a_id, b_id, pid, a_id, b_id], 1).reshape(-1)
     return ids, forces, n_hits
@@ -282,9 +293,9 @@ def reach(corners, lo, hi, shared):
     REACH_MARGIN; corners (Cd, 4, 2), boxes (Cd, 2), shared (Cd, 4, Cd) from the body.
 
     The narrow phase makes a contact only where a corner of one cell, not shared with the other, lies
-    in the other cell (model §4.2), hence in its box. A pair in which neither cell reaches the other
-    produces no corner hit, and dropping it leaves the order of every other hit unchanged, so the forces
-    keep their bits. Adjacent cells of one body always overlap as boxes but rarely reach each other:
+    in the other cell (docs/evogym.md#broad-phase), hence in its box. A pair in which neither cell reaches
+    the other produces no corner hit, and dropping it leaves the order of every other hit unchanged, so the
+    forces keep their bits. Adjacent cells of one body always overlap as boxes but rarely reach each other:
     on Walker-v0 this leaves about 1 directed pair per substep of the 79 the box test keeps."""
     c = corners[:, :, None, :]  # (Cd, 4, 1, 2)
     inside = jnp.all((c >= lo[None, None] - REACH_MARGIN) & (c <= hi[None, None] + REACH_MARGIN), axis=-1)
@@ -293,10 +304,10 @@ def reach(corners, lo, hi, shared):
 
 def window_candidates(lo, hi, surf, occ, t_lo, t_hi, win: int):
     """Moving cells against terrain cells: a win x win window of world voxels anchored at each moving
-    cell's floor(lo / 0.1) - 1 (model §4.9). Returns the (Cd * win * win,) box-overlap mask, the window's
-    terrain cell ids (Cd, win * win) (-1 where none) and whether some surface cell spans more voxels than
-    the window holds. Candidates are ordered (cell, y, x), so a wider window keeps the relative order of
-    the candidates a narrower one found, and hence the forces' bits."""
+    cell's floor(lo / 0.1) - 1 (docs/evogym.md#terrain-window). Returns the (Cd * win * win,) box-overlap
+    mask, the window's terrain cell ids (Cd, win * win) (-1 where none) and whether some surface cell spans
+    more voxels than the window holds. Candidates are ordered (cell, y, x), so a wider window keeps the
+    relative order of the candidates a narrower one found, and hence the forces' bits."""
     cd = lo.shape[0]
     cell_lo = jnp.floor(exact_div(lo, 0.1)).astype(jnp.int32)
     anchor = cell_lo - 1  # (Cd, 2)
@@ -334,8 +345,10 @@ def node_areas(lo, hi, body: SimBody, terrain: Terrain, layout) -> jnp.ndarray:
         n_lo, n_hi = boxes
         all_lo = jnp.concatenate([lo, n_lo, t_lo])
         all_hi = jnp.concatenate([hi, n_hi, t_hi])
-        return (jnp.minimum(all_lo[children[:, 0]], all_lo[children[:, 1]]),
-                jnp.maximum(all_hi[children[:, 0]], all_hi[children[:, 1]]))
+        return (
+            jnp.minimum(all_lo[children[:, 0]], all_lo[children[:, 1]]),
+            jnp.maximum(all_hi[children[:, 0]], all_hi[children[:, 1]]),
+        )
 
     zeros = jnp.zeros((n, 2), lo.dtype)
     levels = jnp.maximum(body.tree_levels, terrain.dyn_levels[layout])
@@ -366,10 +379,12 @@ def walk_keys(a, b, tables) -> tuple:
     n_words = -(-2 * d // KEY_BITS)
     words = []
     for w in range(n_words):
+
         def packed(pos, valid, bit):
             here = valid & (pos // KEY_BITS == w)
             shift = (KEY_BITS - 1) - pos % KEY_BITS
             return jnp.sum(jnp.where(here, bit << shift, 0), axis=1)
+
         words.append(packed(pos_a, va, bits[a]) + packed(pos_b, vb, bits[b]))
     return tuple(k.astype(jnp.int32) for k in (rank[a] * RANK_BASE + rank[b], *words))
 
@@ -445,16 +460,22 @@ def _ordered_contact(c, dd_mask, ds_mask, sid, fd_vel, capacity: Capacity):
             nkeys = walk_keys(na, nb, c["keys"])
             fresh = fresh & _key_after(nkeys, threshold)
             all_valid = jnp.concatenate([valid, fresh])
-            merged = jax.lax.sort(((~all_valid).astype(jnp.int32),)
-                                  + tuple(jnp.concatenate([k, nk]) for k, nk in zip(keys, nkeys))
-                                  + (jnp.concatenate([a, na]), jnp.concatenate([b, nb])),
-                                  num_keys=1 + n_keys)
+            merged = jax.lax.sort(
+                ((~all_valid).astype(jnp.int32),)
+                + tuple(jnp.concatenate([k, nk]) for k, nk in zip(keys, nkeys))
+                + (jnp.concatenate([a, na]), jnp.concatenate([b, nb])),
+                num_keys=1 + n_keys,
+            )
             out = tuple(m[:kb] for m in merged)
-            return out[1:1 + n_keys], out[1 + n_keys], out[2 + n_keys], out[0] == 0, i + 1
+            return out[1 : 1 + n_keys], out[1 + n_keys], out[2 + n_keys], out[0] == 0, i + 1
 
-        empty = (tuple(jnp.full(kb, top, jnp.int32) + batched for _ in range(n_keys)),
-                 jnp.zeros(kb, jnp.int32) + batched, jnp.zeros(kb, jnp.int32) + batched,
-                 jnp.zeros(kb, bool) | (batched > 0), batched)
+        empty = (
+            tuple(jnp.full(kb, top, jnp.int32) + batched for _ in range(n_keys)),
+            jnp.zeros(kb, jnp.int32) + batched,
+            jnp.zeros(kb, jnp.int32) + batched,
+            jnp.zeros(kb, bool) | (batched > 0),
+            batched,
+        )
         return jax.lax.while_loop(lambda carry: carry[4] * h < n_total, block, empty)[:4]
 
     def one_pass(carry):
@@ -480,8 +501,12 @@ def _ordered_contact(c, dd_mask, ds_mask, sid, fd_vel, capacity: Capacity):
     # the loop constants depend on the candidates, so that under vmap they are batched from the start
     # (else vmap traces each loop body twice to find which carries are batched)
     batched = 0 * n_total
-    init = (jnp.zeros_like(fd_vel), tuple(jnp.full((), -1, jnp.int32) + batched for _ in range(n_keys)),
-            batched, n_total >= 0)
+    init = (
+        jnp.zeros_like(fd_vel),
+        tuple(jnp.full((), -1, jnp.int32) + batched for _ in range(n_keys)),
+        batched,
+        n_total >= 0,
+    )
     # keys are unique (two visits' paths differ where they part), so every pass takes a visit while
     # some are left; the last flag also ends the loop on a pass without one (non-finite areas)
     return jax.lax.while_loop(lambda carry: (carry[2] < n_total) & carry[3], one_pass, init)[0]
@@ -492,7 +517,7 @@ def _contact_inputs(pos: jnp.ndarray, body: SimBody, terrain: Terrain, layout) -
     cells' box-overlap matrix and its unordered pairs, the layout's terrain tables, and the tree
     tables of every cell ([moving | terrain]) with this substep's node areas (`walk_keys`)."""
     dtype = pos.dtype
-    pm, cd = pos.shape[0], body.cell_points.shape[0]
+    cd = body.cell_points.shape[0]
     t_points = terrain.points[layout].astype(dtype)
     corners = pos[body.cell_points]  # (Cd, 4, 2)
     lo, hi = corners.min(axis=1), corners.max(axis=1)
@@ -511,13 +536,20 @@ def _contact_inputs(pos: jnp.ndarray, body: SimBody, terrain: Terrain, layout) -
     keys = dict(
         rank=jnp.concatenate([body.cell_rank, terrain.cell_rank]),
         depth=jnp.concatenate([body.cell_depth, terrain.dyn_cell_depth[layout], terrain.cell_depth[layout]]),
-        anc=jnp.concatenate([widen(body.cell_anc), widen(terrain.dyn_cell_anc[layout]),
-                             widen(terrain.cell_anc[layout])]),
-        bits=jnp.concatenate([widen(body.cell_bits), widen(terrain.dyn_cell_bits[layout]),
-                              widen(terrain.cell_bits[layout])]),
-        area=node_areas(lo, hi, body, terrain, layout))
+        anc=jnp.concatenate(
+            [widen(body.cell_anc), widen(terrain.dyn_cell_anc[layout]), widen(terrain.cell_anc[layout])]
+        ),
+        bits=jnp.concatenate(
+            [widen(body.cell_bits), widen(terrain.dyn_cell_bits[layout]), widen(terrain.cell_bits[layout])]
+        ),
+        area=node_areas(lo, hi, body, terrain, layout),
+    )
     return dict(
-        lo=lo, hi=hi, surf=surf, overlap=overlap, keys=keys,
+        lo=lo,
+        hi=hi,
+        surf=surf,
+        overlap=overlap,
+        keys=keys,
         dd_mask=touch.reshape(-1)[jnp.asarray(iu * cd + ju, dtype=jnp.int32)],  # unordered pairs i < j
         pairs=(jnp.asarray(iu, jnp.int32), jnp.asarray(ju, jnp.int32)),  # the moving cells of each of them
         # every cell's corner positions, gathered once: pairs then copy a cell's 4 corners in one slice
@@ -525,12 +557,13 @@ def _contact_inputs(pos: jnp.ndarray, body: SimBody, terrain: Terrain, layout) -
         all_cells=jnp.concatenate([body.cell_points, terrain.cell_ids]),  # one id space (Terrain.cell_ids)
         all_sides=jnp.concatenate([body.cell_side_surface, terrain.cell_side_surface]),
         all_objects=jnp.concatenate([body.cell_object, terrain.cell_object]),
-        occ=terrain.occupancy[layout], t_lo=terrain.cell_lo[layout].astype(dtype),
-        t_hi=terrain.cell_hi[layout].astype(dtype))
+        occ=terrain.occupancy[layout],
+        t_lo=terrain.cell_lo[layout].astype(dtype),
+        t_hi=terrain.cell_hi[layout].astype(dtype),
+    )
 
 
-def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
-                   capacity: Capacity):
+def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout, capacity: Capacity):
     """Object-contact forces on the moving points, the moving cells' box-overlap matrix (for the
     instability check) and a flag raised only when a cell box spans more voxel boundaries than the
     terrain window holds (`window - 2`; a box under 0.2 wide never does, and the clamps hold a cell
@@ -541,14 +574,14 @@ def contact_forces(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     the most chunks is done (vmapped `while_loop`s). The narrow phase is jitted per chunk size
     (`_narrow_phase_jit`): JAX traces it once and reuses the jaxpr at every call site; XLA inlines it."""
     c = _contact_inputs(pos, body, terrain, layout)
-    ds_mask, sid, window_spill = window_candidates(c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"],
-                                                   capacity.window)
+    ds_mask, sid, window_spill = window_candidates(
+        c["lo"], c["hi"], c["surf"], c["occ"], c["t_lo"], c["t_hi"], capacity.window
+    )
     contact = _ordered_contact(c, c["dd_mask"], ds_mask, sid, fd_vel, capacity)
     return contact, c["overlap"], window_spill
 
 
-def contact_demand(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout,
-                   capacity: Capacity):
+def contact_demand(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain: Terrain, layout, capacity: Capacity):
     """What one substep's contact needs (diagnostics, benchmarks/contact_hunt.py): the directed cell
     pairs (two per leaf visit) and corner hits the narrow phase finds in one chunk holding every
     candidate, and the widest surface-cell box in voxels (floor(hi / 0.1) - floor(lo / 0.1)), against
@@ -562,15 +595,25 @@ def contact_demand(pos: jnp.ndarray, fd_vel: jnp.ndarray, body: SimBody, terrain
     a, b = _visits(sel, c, sid, n_dd=c["dd_mask"].shape[0], win=win)
     valid = jnp.arange(n) < n_visits
     zero = jnp.zeros((), jnp.int32)
-    _, n_hits = _narrow_phase(a, b, valid, c["cell_corners"], c["all_cells"], c["all_sides"], fd_vel,
-                              jnp.zeros_like(fd_vel), zero, contacts=8 * n)
+    _, n_hits = _narrow_phase(
+        a,
+        b,
+        valid,
+        c["cell_corners"],
+        c["all_cells"],
+        c["all_sides"],
+        fd_vel,
+        jnp.zeros_like(fd_vel),
+        zero,
+        contacts=8 * n,
+    )
     lo, hi = c["lo"], c["hi"]
     span = jnp.floor(exact_div(hi, 0.1)).astype(jnp.int32) - jnp.floor(exact_div(lo, 0.1)).astype(jnp.int32)
     return 2 * n_visits, n_hits, jnp.max(jnp.where(c["surf"][:, None], span, 0))
 
 
 def instability(overlap: jnp.ndarray, body: SimBody) -> jnp.ndarray:
-    """EvoGym's self-collision detector on the start-of-substep boxes (model §4.8)."""
+    """EvoGym's self-collision detector on the start-of-substep boxes (docs/evogym.md#instability)."""
     cr = body.unstable_pairs.shape[0]
     count = jnp.sum(overlap[:cr, :cr] & body.unstable_pairs)
     return count > body.n_surface
@@ -599,14 +642,18 @@ def _spring_and_body_forces(x, w, rest, contact, body: SimBody):
 
 
 def _global_clamp(pos, body: SimBody):
-    """EvoGym's simultaneous +-25 % clamp (model §3.5); immobile points keep their positions."""
+    """EvoGym's simultaneous +-25 % clamp (docs/evogym.md#length-clamps); immobile points keep their
+    positions."""
     a, b = body.edge_points[:, 0], body.edge_points[:, 1]
     d = pos[a] - pos[b]
     length = jnp.sqrt(dot2(d, d))
     safe = jnp.where(body.edge_mask, length, 1.0)
     strain = length / body.edge_rest
-    excess = jnp.where(strain > GLOBAL_MAX, length - mul(GLOBAL_MAX, body.edge_rest),
-                       jnp.where(strain < GLOBAL_MIN, length - mul(GLOBAL_MIN, body.edge_rest), 0.0))
+    excess = jnp.where(
+        strain > GLOBAL_MAX,
+        length - mul(GLOBAL_MAX, body.edge_rest),
+        jnp.where(strain < GLOBAL_MIN, length - mul(GLOBAL_MIN, body.edge_rest), 0.0),
+    )
     corr = (d * jnp.where(body.edge_mask, excess / (safe * 2), 0.0)[:, None]) * GLOBAL_GAIN
     return jnp.where(body.point_mobile[:, None], edge_accumulate(pos, corr, body), pos)
 
@@ -632,15 +679,18 @@ def _rigid_clamp(pos, body: SimBody):
         c2 = jnp.where(under, (length - 0.1 * RIGID_MIN) / (safe * 2), 0.0)
         factor = jnp.where(has & (over | under), c1 + c2, 0.0)
         move = factor != 0  # EvoGym moves only these (a zero correction would move nothing either)
-        return (jnp.where(move, px + -RIGID_GAIN * (dx * factor), px),
-                jnp.where(move, py + -RIGID_GAIN * (dy * factor), py))
+        return (
+            jnp.where(move, px + -RIGID_GAIN * (dx * factor), px),
+            jnp.where(move, py + -RIGID_GAIN * (dy * factor), py),
+        )
 
     px, py = jax.lax.fori_loop(0, body.n_waves, one_wave, (pos[:, 0], pos[:, 1]))
     return jnp.stack([px, py], axis=-1)
 
 
 def substep(state: SimState, targets, body: SimBody, terrain: Terrain, layout, capacity: Capacity):
-    """One 1e-4 s substep in EvoGym's order (model §3.2); returns the new state and its flags."""
+    """One 1e-4 s substep in EvoGym's order (docs/evogym.md#integration); returns the new state and its
+    flags."""
     pos, vel = state.pos, state.vel
     contact, overlap, overflow = contact_forces(pos, state.fd_vel, body, terrain, layout, capacity)
     unstable = instability(overlap, body)
@@ -657,7 +707,8 @@ def substep(state: SimState, targets, body: SimBody, terrain: Terrain, layout, c
     k3x, k3v = mul(vel + k2v * 0.5, DT), mul(f(pos + k2x * 0.5, vel + k2v * 0.5), DT)
     k4x, k4v = mul(vel + k3v, DT), mul(f(pos + k3x, vel + k3v), DT)
     # every point goes through the RK4 stages, immobile ones too (their stage drift reaches mobile
-    # neighbours through springs, suite §6 F1); only the final increment of an immobile point is dropped
+    # neighbours through springs, docs/evogym.md#integration); only the final increment of an immobile point
+    # is dropped
     live = body.point_mobile[:, None]
     new_pos = pos + jnp.where(live, exact_div(k1x + 2 * k2x + 2 * k3x + k4x, 6.0), 0.0)
     new_vel = vel + jnp.where(live, exact_div(k1v + 2 * k2v + 2 * k3v + k4v, 6.0), 0.0)
@@ -671,7 +722,8 @@ def env_substeps(state: SimState, action, body: SimBody, terrain: Terrain, layou
     """30 substeps under one action. Returns (state, aborted, overflow).
 
     On an instability abort EvoGym stores no snapshot; here the pre-step state is returned, which is
-    what every observation and reward of that step reads (model §3.9)."""
+    what every observation and reward of that step reads
+    (docs/evogym.md#velocities-and-snapshots)."""
     targets = actuation_targets(action, body)
 
     def body_fn(carry, _):

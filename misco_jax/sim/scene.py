@@ -1,4 +1,5 @@
 """Padded, fixed-capacity device arrays for one robot body plus its world (host-built, then pure data)."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -9,8 +10,7 @@ import numpy as np
 from flax import struct
 
 from misco_jax.bodies import FIXED
-from misco_jax.sim.body import (ObjectTopology, as_body_grid, compile_object, max_edges, max_points,
-                                rigid_waves)
+from misco_jax.sim.body import ObjectTopology, as_body_grid, compile_object, max_edges, max_points, rigid_waves
 from misco_jax.sim.bvh import BoxTree, build_tree
 from misco_jax.sim.world import PlacedObject
 
@@ -47,11 +47,12 @@ class Capacity:
             if not isinstance(v, (int, np.integer)) or v <= 0:
                 raise ValueError(f"Capacity.{f} must be a positive integer, got {v!r}")
         if self.pairs % 2:
-            raise ValueError(f"Capacity.pairs must be even (each leaf visit runs in both directions), "
-                             f"got {self.pairs}")
+            raise ValueError(f"Capacity.pairs must be even (each leaf visit runs in both directions), got {self.pairs}")
         if self.visits is not None and self.visits % (self.pairs // 2):
-            raise ValueError(f"Capacity.visits must be a multiple of pairs / 2 = {self.pairs // 2} (the "
-                             f"sorted buffer is resolved pairs / 2 visits at a time), got {self.visits}")
+            raise ValueError(
+                f"Capacity.visits must be a multiple of pairs / 2 = {self.pairs // 2} (the "
+                f"sorted buffer is resolved pairs / 2 visits at a time), got {self.visits}"
+            )
         if self.window < 4:
             raise ValueError("Capacity.window must be at least 4 voxels (a clamped cell spans up to 0.18)")
 
@@ -160,7 +161,7 @@ class SimBody:
     edge_actuators: jnp.ndarray  # (Em, 2) int32 action ids, -1 for none
     point_edges: jnp.ndarray  # (Pm, 8) int32 incident edges
     point_edge_sign: jnp.ndarray  # (Pm, 8) -1 where the point is the edge's a, +1 for b, 0 padding
-    point_mobile: jnp.ndarray  # (Pm,) bool real points that move (a fixed cell's corners do not, §1.7)
+    point_mobile: jnp.ndarray  # (Pm,) bool real points that move (docs/evogym.md#fixed-points)
     cell_points: jnp.ndarray  # (Cd, 4) int32 mobile point ids TL, TR, BR, BL
     cell_object: jnp.ndarray  # (Cd,) int32 object of each cell: 0 the robot, then 1, 2, ... (padding -1)
     cell_side_surface: jnp.ndarray  # (Cd, 4) bool
@@ -175,7 +176,6 @@ class SimBody:
     actuator_mask: jnp.ndarray  # (Cr,) bool real action slots
     n_actuators: jnp.ndarray  # () int32
     grid: jnp.ndarray  # (H, W) int32 body, padded with 0 (for rendering and logging)
-    grid_shape: jnp.ndarray  # (2,) int32 the body's own height and width
     # the robot's box tree (bvh.py; the objects' are in Terrain): ranks in EvoGym's object order for
     # every moving cell (the robot is 0), and for the robot's cells their leaf depth, the internal
     # nodes above (ids 0 .. Nr - 1 of the node areas, Nr = max(Cr - 1, 1)) and the child bits;
@@ -219,12 +219,15 @@ def _terrain_surface_tables(objs: Sequence[PlacedObject], topos: Sequence[Object
         rc = topo.cell_rc[surf]
         cell_xy.append(np.stack([obj.x + rc[:, 1], obj.y + (h - 1 - rc[:, 0])], axis=1))
         base += topo.n_points
-    return (np.concatenate(cell_points).astype(np.int32), np.concatenate(side_surface),
-            np.concatenate(cell_xy).astype(np.int64))
+    return (
+        np.concatenate(cell_points).astype(np.int32),
+        np.concatenate(side_surface),
+        np.concatenate(cell_xy).astype(np.int64),
+    )
 
 
 def immobile_points(topo: ObjectTopology) -> np.ndarray:
-    """(n,) bool: corners of the object's fixed cells (model §1.7)."""
+    """(n,) bool: corners of the object's fixed cells (docs/evogym.md#fixed-points)."""
     out = np.zeros(topo.n_points, dtype=bool)
     out[topo.cell_points[topo.cell_material == FIXED].reshape(-1)] = True
     return out
@@ -291,8 +294,11 @@ def _tree_children(tree: BoxTree, cell_box: np.ndarray, node_box_base: int) -> n
     """Children of the internal nodes as box ids: a leaf's cell via cell_box, an internal node k as
     node_box_base + k."""
     nl = tree.n_leaves
-    ids = np.where(tree.children < nl, cell_box[tree.leaf_cell[np.minimum(tree.children, nl - 1)]],
-                   node_box_base + tree.children - nl)
+    ids = np.where(
+        tree.children < nl,
+        cell_box[tree.leaf_cell[np.minimum(tree.children, nl - 1)]],
+        node_box_base + tree.children - nl,
+    )
     return ids.reshape(-1, 2)
 
 
@@ -306,8 +312,9 @@ def build_terrain(spec: WorldSpec, capacity: Capacity = Capacity()) -> Terrain:
     n_static = sum(t.n_points for t in topos)
     pm = capacity.points + sum(m.topo.n_points for m in moving)
     cell_ids = cell_points.astype(np.int64) + pm
-    cell_object = np.concatenate([np.full(int(t.cell_surface.sum()), 1000 + i) for i, t in enumerate(topos)]
-                                 + [np.zeros(0, np.int64)])
+    cell_object = np.concatenate(
+        [np.full(int(t.cell_surface.sum()), 1000 + i) for i, t in enumerate(topos)] + [np.zeros(0, np.int64)]
+    )
     # the mixed objects' fixed surface cells: positions from their start (frozen), ids their mobile ones;
     # their points follow the static objects' in the terrain's point table
     mixed, base = [], n_static
@@ -326,8 +333,11 @@ def build_terrain(spec: WorldSpec, capacity: Capacity = Capacity()) -> Terrain:
     points, lo, hi, occ, dyn = [], [], [], [], []
     for layout in spec.layouts:
         statics = [o for o in layout if o.is_static]
-        pos = np.concatenate([np.zeros((0, 2))] + [t.positions(o.x, o.y) for o, t in zip(statics, topos)]
-                             + [t.positions(o.x, o.y) for o, t, _ in mixed])
+        pos = np.concatenate(
+            [np.zeros((0, 2))]
+            + [t.positions(o.x, o.y) for o, t in zip(statics, topos)]
+            + [t.positions(o.x, o.y) for o, t, _ in mixed]
+        )
         _, _, xy = _terrain_surface_tables(statics, topos)
         for o, t, keep in mixed:
             rc = t.cell_rc[keep]
@@ -338,8 +348,11 @@ def build_terrain(spec: WorldSpec, capacity: Capacity = Capacity()) -> Terrain:
         hi.append(box_hi)
         occ.append(xy)
         dynamics = [o for o in layout if not o.is_static]
-        dyn.append(np.concatenate([compile_object(o.grid, o.connections).positions(o.x, o.y) for o in dynamics])
-                   if dynamics else np.zeros((0, 2)))
+        dyn.append(
+            np.concatenate([compile_object(o.grid, o.connections).positions(o.x, o.y) for o in dynamics])
+            if dynamics
+            else np.zeros((0, 2))
+        )
     trees = _object_trees(spec, capacity, moving, topos, mixed, n_terrain=len(cell_points))
     gw = max(int(xy[:, 0].max()) for xy in occ) + 1
     gh = max(int(xy[:, 1].max()) for xy in occ) + 1
@@ -364,8 +377,9 @@ def build_terrain(spec: WorldSpec, capacity: Capacity = Capacity()) -> Terrain:
     )
 
 
-def _object_trees(spec: WorldSpec, capacity: Capacity, moving: list[MovingObject], static_topos, mixed,
-                  n_terrain: int) -> dict:
+def _object_trees(
+    spec: WorldSpec, capacity: Capacity, moving: list[MovingObject], static_topos, mixed, n_terrain: int
+) -> dict:
     """The Terrain's tree tables (see its fields): every non-robot object's tree, per layout."""
     statics0 = spec.static_objects
     cr, nr = capacity.cells, robot_nodes(capacity)
@@ -407,11 +421,24 @@ def _object_trees(spec: WorldSpec, capacity: Capacity, moving: list[MovingObject
                 built[key] = (topo, build_tree(topo.cell_rc, topo.cell_side_surface, lo, hi), lo, hi)
             trees[o.name] = built[key]
         per_layout.append(trees)
-    depth_slots = max([1] + [max(int(tr.paths(tp.n_cells)[0].max()), 1) for trees in per_layout
-                             for tp, tr, _, _ in trees.values()])
+    depth_slots = max(
+        [1] + [max(int(tr.paths(tp.n_cells)[0].max()), 1) for trees in per_layout for tp, tr, _, _ in trees.values()]
+    )
 
-    out = {k: [] for k in ("cell_depth", "cell_anc", "cell_bits", "dyn_cell_depth", "dyn_cell_anc",
-                           "dyn_cell_bits", "dyn_children", "dyn_levels", "static_area")}
+    out = {
+        k: []
+        for k in (
+            "cell_depth",
+            "cell_anc",
+            "cell_bits",
+            "dyn_cell_depth",
+            "dyn_cell_anc",
+            "dyn_cell_bits",
+            "dyn_children",
+            "dyn_levels",
+            "static_area",
+        )
+    }
     for trees in per_layout:
         depth = np.full(n_terrain, -1, np.int64)
         anc = np.zeros((n_terrain, depth_slots), np.int64)
@@ -447,10 +474,17 @@ def _object_trees(spec: WorldSpec, capacity: Capacity, moving: list[MovingObject
             areas.append((nhi[:, 0] - nlo[:, 0]) * (nhi[:, 1] - nlo[:, 1]))
         if node != nr + nd:  # a guard
             raise ValueError("movable-object tree sizes disagree")
-        for k, v in (("cell_depth", depth), ("cell_anc", anc), ("cell_bits", bits), ("dyn_cell_depth", d_depth),
-                     ("dyn_cell_anc", d_anc), ("dyn_cell_bits", d_bits),
-                     ("dyn_children", np.concatenate(children)), ("dyn_levels", levels),
-                     ("static_area", np.concatenate(areas))):
+        for k, v in (
+            ("cell_depth", depth),
+            ("cell_anc", anc),
+            ("cell_bits", bits),
+            ("dyn_cell_depth", d_depth),
+            ("dyn_cell_anc", d_anc),
+            ("dyn_cell_bits", d_bits),
+            ("dyn_children", np.concatenate(children)),
+            ("dyn_levels", levels),
+            ("static_area", np.concatenate(areas)),
+        ):
             out[k].append(v)
     res = {k: np.stack(v) for k, v in out.items()}
     for k in res:
@@ -490,16 +524,16 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
 
     def put(topo: ObjectTopology, p0: int, e0: int, c0: int, cells: np.ndarray, obj: int) -> int:
         n, e, c = topo.n_points, topo.n_edges, int(cells.sum())
-        point_mask[p0:p0 + n] = True
-        point_mobile[p0:p0 + n] = ~immobile_points(topo)
-        edge_points[e0:e0 + e] = topo.edge_points + p0
-        edge_rest[e0:e0 + e] = topo.edge_rest
-        edge_k[e0:e0 + e] = topo.edge_stiffness
-        edge_mask[e0:e0 + e] = True
-        cell_points[c0:c0 + c] = topo.cell_points[cells] + p0
-        cell_side_surface[c0:c0 + c] = topo.cell_side_surface[cells]
-        cell_surface[c0:c0 + c] = topo.cell_surface[cells]
-        cell_object[c0:c0 + c] = obj
+        point_mask[p0 : p0 + n] = True
+        point_mobile[p0 : p0 + n] = ~immobile_points(topo)
+        edge_points[e0 : e0 + e] = topo.edge_points + p0
+        edge_rest[e0 : e0 + e] = topo.edge_rest
+        edge_k[e0 : e0 + e] = topo.edge_stiffness
+        edge_mask[e0 : e0 + e] = True
+        cell_points[c0 : c0 + c] = topo.cell_points[cells] + p0
+        cell_side_surface[c0 : c0 + c] = topo.cell_side_surface[cells]
+        cell_surface[c0 : c0 + c] = topo.cell_surface[cells]
+        cell_object[c0 : c0 + c] = obj
         return c
 
     put(robot, 0, 0, 0, np.ones(robot.n_cells, bool), 0)
@@ -519,8 +553,8 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
             point_sign[p, fill[p]] = sign
             fill[p] += 1
 
-    # the rigid clamp runs over every rigid cell of every object in global order (model §3.6): the
-    # robot's, then the movable objects' (rigid packages, beams, blocks); objects share no points, so
+    # the rigid clamp runs over every rigid cell of every object in global order (docs/evogym.md#length-clamps):
+    # the robot's, then the movable objects' (rigid packages, beams, blocks); objects share no points, so
     # their items fill the same waves
     items = [robot.rigid_items] + [m.topo.rigid_items + m.start for m in moving]
     items = np.concatenate(items).reshape(-1, 2)
@@ -537,7 +571,7 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
         wave_has[wv, a] = wave_has[wv, b] = True
 
     cell_shared = np.any(cell_points[:, :, None, None] == cell_points[None, None, :, :], axis=-1)
-    cell_shared &= (cell_surface[:, None, None] & cell_surface[None, None, :])  # padding cells share nothing
+    cell_shared &= cell_surface[:, None, None] & cell_surface[None, None, :]  # padding cells share nothing
 
     rc = robot.cell_rc
     surf = robot.cell_surface
@@ -548,7 +582,7 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
     x, y = spec.robot_start if start is None else (int(start[0]), int(start[1]))
     robot_init = np.zeros((pr, 2))
     robot_init[: robot.n_points] = robot.positions(x, y)
-    robot_init[robot.n_points:] = robot_init[0]  # padded points sit on a real one and never move
+    robot_init[robot.n_points :] = robot_init[0]  # padded points sit on a real one and never move
 
     # the robot's box tree, from its start positions (ties between equal areas depend on their bits)
     nr = robot_nodes(capacity)
@@ -564,7 +598,7 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
     cell_rank = np.zeros(cm, np.int32)
     c0 = cr
     for m, cells in zip(moving, dyn_cells):
-        cell_rank[c0:c0 + int(cells.sum())] = object_rank(spec, m.obj)
+        cell_rank[c0 : c0 + int(cells.sum())] = object_rank(spec, m.obj)
         c0 += int(cells.sum())
 
     act_mask = np.zeros(cr, dtype=bool)
@@ -572,16 +606,34 @@ def compile_body_arrays(body, spec: WorldSpec, capacity: Capacity = Capacity(), 
     padded_grid = np.zeros((capacity.height, capacity.width), dtype=np.int32)
     padded_grid[: grid.shape[0], : grid.shape[1]] = grid
     return dict(
-        robot_init=robot_init, point_mask=point_mask, point_mobile=point_mobile,
-        n_robot_points=np.int32(robot.n_points), cell_object=cell_object,
-        edge_points=edge_points, edge_rest=edge_rest, edge_stiffness=edge_k, edge_mask=edge_mask,
-        edge_actuators=edge_act, point_edges=point_edges, point_edge_sign=point_sign,
-        cell_points=cell_points, cell_side_surface=cell_side_surface, cell_surface=cell_surface,
+        robot_init=robot_init,
+        point_mask=point_mask,
+        point_mobile=point_mobile,
+        n_robot_points=np.int32(robot.n_points),
+        cell_object=cell_object,
+        edge_points=edge_points,
+        edge_rest=edge_rest,
+        edge_stiffness=edge_k,
+        edge_mask=edge_mask,
+        edge_actuators=edge_act,
+        point_edges=point_edges,
+        point_edge_sign=point_sign,
+        cell_points=cell_points,
+        cell_side_surface=cell_side_surface,
+        cell_surface=cell_surface,
         cell_shared=cell_shared,
-        wave_partner=wave_partner, wave_has=wave_has, n_waves=np.int32(n_waves),
-        unstable_pairs=unstable, n_surface=np.int32(surf.sum()), actuator_mask=act_mask,
-        n_actuators=np.int32(len(robot.actuator_cells)), grid=padded_grid,
-        grid_shape=np.array(grid.shape, dtype=np.int32),
-        cell_rank=cell_rank, cell_depth=cell_depth, cell_anc=cell_anc, cell_bits=cell_bits,
-        node_children=node_children, tree_levels=np.int32(max(int(r_depth.max()), 0)),
+        wave_partner=wave_partner,
+        wave_has=wave_has,
+        n_waves=np.int32(n_waves),
+        unstable_pairs=unstable,
+        n_surface=np.int32(surf.sum()),
+        actuator_mask=act_mask,
+        n_actuators=np.int32(len(robot.actuator_cells)),
+        grid=padded_grid,
+        cell_rank=cell_rank,
+        cell_depth=cell_depth,
+        cell_anc=cell_anc,
+        cell_bits=cell_bits,
+        node_children=node_children,
+        tree_levels=np.int32(max(int(r_depth.max()), 0)),
     )

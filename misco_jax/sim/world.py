@@ -1,4 +1,5 @@
 """EvoGym world files (shipped in this package) parsed into placed object grids, host side."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -11,12 +12,41 @@ import numpy as np
 from misco_jax.bodies import EMPTY, FIXED, has_actuator
 from misco_jax.sim.body import _find
 
-WORLD_FILES = ("Walker-v0", "Climber-v0", "DownStepper-v0", "Carrier-v0", "Pusher-v0", "PlatformJumper-v0",
-               "Flipper-v0", "Jumper-v0", "Balancer-v0", "Balancer-v1", "UpStepper-v0", "ObstacleTraverser-v0",
-               "ObstacleTraverser-v1", "Hurdler-v0", "GapJumper-v0", "Thrower-v0", "ShapeChange", "Climber-v2",
-               "BidirectionalWalker-v0", "BridgeWalker-v0", "CaveCrawler-v0", "Traverser-v0", "Lifter-v0",
-               "Carrier-v1", "Pusher-v1", "BeamToppler-v0", "BeamSlider-v0", "Climber-v1", "package", "peg",
-               "rigid_1x1", "rigid_2x2", "rigid_3x3")
+WORLD_FILES = (
+    "Walker-v0",
+    "Climber-v0",
+    "DownStepper-v0",
+    "Carrier-v0",
+    "Pusher-v0",
+    "PlatformJumper-v0",
+    "Flipper-v0",
+    "Jumper-v0",
+    "Balancer-v0",
+    "Balancer-v1",
+    "UpStepper-v0",
+    "ObstacleTraverser-v0",
+    "ObstacleTraverser-v1",
+    "Hurdler-v0",
+    "GapJumper-v0",
+    "Thrower-v0",
+    "ShapeChange",
+    "Climber-v2",
+    "BidirectionalWalker-v0",
+    "BridgeWalker-v0",
+    "CaveCrawler-v0",
+    "Traverser-v0",
+    "Lifter-v0",
+    "Carrier-v1",
+    "Pusher-v1",
+    "BeamToppler-v0",
+    "BeamSlider-v0",
+    "Climber-v1",
+    "package",
+    "peg",
+    "rigid_1x1",
+    "rigid_2x2",
+    "rigid_3x3",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,7 +61,7 @@ class PlacedObject:
 
     @property
     def is_static(self) -> bool:
-        """Terrain is simply an object made only of fixed voxels (model §5.1)."""
+        """Terrain is simply an object made only of fixed voxels (docs/evogym.md#world-files)."""
         cells = self.grid[self.grid != EMPTY]
         return bool(cells.size) and bool(np.all(cells == FIXED))
 
@@ -41,7 +71,8 @@ def world_path(name: str) -> str:
 
 
 def load_world(name_or_path: str) -> tuple[tuple[int, int], list[PlacedObject]]:
-    """Parse a world JSON (EvoGym format, model §5.1) into its grid size and placed objects."""
+    """Parse a world JSON (EvoGym format, docs/evogym.md#world-files) into its grid size and placed
+    objects."""
     path = name_or_path if os.path.isfile(name_or_path) else world_path(name_or_path)
     if not os.path.isfile(path):
         raise ValueError(f"unknown world {name_or_path!r}; shipped worlds: {', '.join(WORLD_FILES)}")
@@ -76,8 +107,10 @@ def load_world(name_or_path: str) -> tuple[tuple[int, int], list[PlacedObject]]:
                 if a != b:
                     conns.add((min(a, b), max(a, b)))
         if _components(grid, conns) != 1:
-            raise ValueError(f"world {path}: object {name!r} is not connected through its neighbors "
-                             f"(EvoGym refuses such an object: 'object must be connected')")
+            raise ValueError(
+                f"world {path}: object {name!r} is not connected through its neighbors "
+                f"(EvoGym refuses such an object: 'object must be connected')"
+            )
         objects.append(PlacedObject(name, grid, frozenset(conns), x0, y0))
     return (width, height), objects
 
@@ -87,6 +120,7 @@ def _components(grid: np.ndarray, connections) -> int:
     `ObjectCreator::get_connected_components` floods them."""
     flat = grid.reshape(-1) != EMPTY
     parent = list(range(flat.size))
+
     def cell(i):  # a neighbour index outside the object's box joins nothing
         return 0 <= i < flat.size and flat[i]
 
@@ -109,7 +143,9 @@ def placed(obj: PlacedObject, name: str, x: int, y: int) -> PlacedObject:
 
 
 def sort_objects(objects: list[PlacedObject]) -> list[PlacedObject]:
-    """EvoGym's load order: objects with an actuator (robots) by name, then the rest by name (§1.9)."""
+    """EvoGym's load order: objects with an actuator (robots) by name, then the rest by name
+    (docs/evogym.md#object-order)."""
+
     def is_robot(o: PlacedObject) -> bool:
         return has_actuator(o.grid)
 

@@ -11,8 +11,9 @@ the `random` module seen by `evogym.envs.manipulate` with a stub whose `randint`
 values, then checks that the package's initial points sit at voxel (21 + ox, 41 + oy) and that EvoGym's
 `offsetx/offsety` are the forced ones.
 
-For every layout, in float64 (nothing is cast), with the body of evogym-model.md §11.4 and the open-loop
-actions `a[t, i] = 1.1 + 0.5 sin(0.3 t + i)` (t = 0..T-1, T = 50), it stores:
+For every layout, in float64 (nothing is cast), with the golden body of
+docs/evogym.md#reference-counts-and-golden-numbers and the open-loop actions
+`a[t, i] = 1.1 + 0.5 sin(0.3 t + i)` (t = 0..T-1, T = 50), it stores:
 
     body          (5, 5) int64           the robot
     actions       (T, 13) float64        the actions (the same for every layout)
@@ -28,6 +29,7 @@ Rerun (from the repository root, with EvoGym importable; takes about a minute):
 
     python tests/data/make_catcher_layouts.py            # writes tests/data/catcher_layouts.npz
 """
+
 from __future__ import annotations
 
 import itertools
@@ -98,8 +100,10 @@ def main() -> None:
         rec["terminated"].append(np.asarray(term, dtype=bool))
         rec["package_pos"].append(np.asarray(pkg, dtype=np.float64))
         rec["robot_pos"].append(np.asarray(rob, dtype=np.float64))
-        print(f"layout ({ox:+d}, {oy}): package com y {rec['package_pos'][-1][-1][1].mean():.4f} "
-              f"after {STEPS} steps", file=sys.stderr)
+        print(
+            f"layout ({ox:+d}, {oy}): package com y {rec['package_pos'][-1][-1][1].mean():.4f} after {STEPS} steps",
+            file=sys.stderr,
+        )
     env.close()
 
     data = {k: np.asarray(v) for k, v in rec.items()}

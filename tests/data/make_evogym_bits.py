@@ -2,11 +2,12 @@
 recordings) of every robot and moving object, for the first steps of trimmed cases in tests/data, to
 test the simulator bit for bit (contact in EvoGym's tree-walk order, the clamps, RK4).
 
-    python tests/data/make_evogym_bits.py      # needs EvoGym (DEVELOPERS.md has the build recipe)
+    python tests/data/make_evogym_bits.py      # needs EvoGym (CONTRIBUTING.md has the build recipe)
 
 EvoGym's Python `pos_at_time` divides by the voxel size; the C++ method under it returns the simulator's
 own values, which `benchmarks/evogym_bits.py:evogym_positions` reads. Each case runs in a fresh EvoGym env
 (up to its termination); keys are CASE/OBJECT, (T+1, 2, n)."""
+
 import os
 import sys
 
@@ -31,10 +32,10 @@ def main(out_file: str = os.path.join(HERE, "evogym_bits.npz")) -> None:
         pos, names, counts, _ = evogym_positions(os.path.join(HERE, case + ".npz"), steps)
         starts = np.concatenate([[0], np.cumsum(counts)])
         for i, n in enumerate(names):
-            p = pos[:, :, starts[i]:starts[i + 1]]
+            p = pos[:, :, starts[i] : starts[i + 1]]
             if n == "robot" or np.any(p != p[:1]):  # the robot and every object that moves
                 out[f"{os.path.basename(case)}/{n}"] = p
-    tmp = out_file[:-len(".npz")] + ".tmp.npz"
+    tmp = out_file[: -len(".npz")] + ".tmp.npz"
     np.savez_compressed(tmp, **out)
     os.replace(tmp, out_file)
 

@@ -4,6 +4,7 @@ iteration order (with the bucket count) after each sequence, for `misco_jax.sim.
 
     python tests/data/make_unordered_set_orders.py      # needs g++ (development only)
 """
+
 import json
 import os
 import random
@@ -48,9 +49,13 @@ def main() -> None:
         text = "".join("".join(f"{o} {k}\n" for o, k in ops) + "p\n" for ops in cases)
         out = subprocess.run([exe], input=text, capture_output=True, text=True, check=True).stdout.splitlines()
     version = subprocess.run(["g++", "--version"], capture_output=True, text=True).stdout.splitlines()[0]
-    data = {"compiler": version, "cases": [{"ops": ops, "bucket_count": int(line.split()[0]),
-                                            "order": [int(x) for x in line.split()[1:]]}
-                                           for ops, line in zip(cases, out)]}
+    data = {
+        "compiler": version,
+        "cases": [
+            {"ops": ops, "bucket_count": int(line.split()[0]), "order": [int(x) for x in line.split()[1:]]}
+            for ops, line in zip(cases, out)
+        ],
+    }
     tmp_path = os.path.join(HERE, "unordered_set_orders.json.tmp")
     with open(tmp_path, "w") as f:
         json.dump(data, f, separators=(",", ":"))
