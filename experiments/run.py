@@ -106,9 +106,7 @@ def main(argv=None) -> int:
             leave=False,
             disable=args.no_progress,
         )
-        [(state, report)] = run_generation(
-            [(run.algo, run.state)], mesh=mesh, progress=lambda n, _: train_bar.update(n)
-        )
+        [(state, report)] = run_generation([(run.algo, run.state)], mesh=mesh, progress=train_bar.update)
         train_bar.close()
         message = run.record_generation(state, report)
         bar.update(run.evaluations() - bar.n)

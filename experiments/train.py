@@ -104,7 +104,7 @@ def main(argv=None) -> list[dict]:
     t0 = time.perf_counter()
     # the members split over every device (on a CPU, one host device per core): one process, every core
     controllers, fitness, metrics = train(
-        keys, env, env_params, config, mesh=population_mesh(), progress=(lambda n, _: bar.update(n)) if bar else None
+        keys, env, env_params, config, mesh=population_mesh(), progress=bar.update if bar else None
     )
     seconds = time.perf_counter() - t0
     if bar:

@@ -198,3 +198,22 @@ def test_float32_mode_runs_and_stays_close_briefly():
     assert b["robot_pos"].dtype == np.float32
     assert np.isfinite(b["robot_pos"]).all()
     assert np.abs(a["robot_pos"] - b["robot_pos"]).max() < 0.1  # float32 drifts (README: measured parity)
+
+
+def test_typed_keys_act_like_legacy_keys(env, bodies):
+    """reset and step take a typed key (jax.random.key) and give the legacy key's results; the state holds
+    plain uint32 key data either way (so a jnp.where over states, or a checkpoint, sees one kind)."""
+    params = env.make_params(bodies[0])
+    a_obs, a_state = env.reset(jax.random.key(7), params)
+    b_obs, b_state = env.reset(jax.random.PRNGKey(7), params)
+    np.testing.assert_array_equal(a_obs, b_obs)
+    for x, y in zip(jax.tree.leaves(a_state), jax.tree.leaves(b_state)):
+        assert not jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+        np.testing.assert_array_equal(x, y)
+    step = jax.jit(env.step)
+    action = np.full(env.action_size, 1.3)
+    out_a = step(jax.random.key(8), a_state, action, params)
+    out_b = step(jax.random.PRNGKey(8), b_state, action, params)
+    for x, y in zip(jax.tree.leaves(out_a), jax.tree.leaves(out_b)):
+        np.testing.assert_array_equal(x, y)
+

@@ -61,3 +61,19 @@ def test_config_errors_name_the_field():
         ga.Config(mutation_rate=1.5)
     with pytest.raises(ValueError, match="min_survivors"):
         ga.Config(pop_size=2, min_survivors=2)
+
+
+def test_typed_and_legacy_keys_give_the_same_state_and_run():
+    """A typed key (jax.random.key) and a legacy one (PRNGKey) of the same seed give the same plain-array
+    state (what a checkpoint holds) and the same generation; another seed does not."""
+    algo = ga.Algorithm(ga.Config(tasks=("Walker-v0",), pop_size=5, generations=2))
+    typed, legacy = algo.init(jax.random.key(3)), algo.init(jax.random.PRNGKey(3))
+    leaves_t, leaves_l = jax.tree.leaves(typed), jax.tree.leaves(legacy)
+    assert not any(jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) for x in leaves_t if hasattr(x, "dtype"))
+    assert all(np.array_equal(a, b) for a, b in zip(leaves_t, leaves_l))
+    [(after_t, _)] = run_generation([(algo, typed)], _fake_evaluate)
+    [(after_l, _)] = run_generation([(algo, legacy)], _fake_evaluate)
+    np.testing.assert_array_equal(after_t.pool.bodies, after_l.pool.bodies)
+    other = algo.init(jax.random.key(4))
+    [(after_o, _)] = run_generation([(algo, other)], _fake_evaluate)
+    assert not np.array_equal(after_o.pool.bodies, after_l.pool.bodies)

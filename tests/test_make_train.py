@@ -46,21 +46,21 @@ single = jax.jit(fn)
 apart = [single(seeds[s], params) for s in range(2)]
 
 def first_update(out):  # what the first update computed, before training amplifies rounding
-    return np.stack([np.asarray(out[k])[..., 0] for k in ("policy_loss", "value_loss", "entropy")])
+    return np.stack([np.asarray(out.metrics[k])[..., 0] for k in ("policy_loss", "value_loss", "entropy")])
 
 for s in range(2):
     mine = jax.tree.map(lambda x: x[s], together)
     np.testing.assert_allclose(first_update(mine), first_update(apart[s]), rtol=1e-5, atol=1e-6)
-    worst = diff(mine["controllers"].params, apart[s]["controllers"].params)
+    worst = diff(mine.controllers.params, apart[s].controllers.params)
     print("spread", worst)
     assert worst <= 2.5 * spread, worst
-    np.testing.assert_array_equal(np.asarray(mine["eval_updates"]), [0, 2, 4])
-    assert np.all(np.isfinite(np.asarray(mine["fitness"])))
+    np.testing.assert_array_equal(np.asarray(mine.metrics["eval_updates"]), [0, 2, 4])
+    assert np.all(np.isfinite(np.asarray(mine.fitness)))
 # negative control: a member compared with the other seed's result fails both checks
 other = jax.tree.map(lambda x: x[0], together)
-assert diff(other["controllers"].params, apart[1]["controllers"].params) > 5 * spread
+assert diff(other.controllers.params, apart[1].controllers.params) > 5 * spread
 assert not np.allclose(first_update(other), first_update(apart[1]), rtol=1e-5, atol=1e-6)
-learner = apart[0]["learner"]
+learner = apart[0].metrics["learner"]
 assert learner.env_state.sim.pos.dtype == jnp.float64
 assert learner.obs_rms.mean.dtype == jnp.float64 and learner.ret_rms.var.dtype == jnp.float64
 assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(learner.params))
@@ -102,29 +102,32 @@ config = PPOConfig(num_envs=2, num_steps=32, num_minibatches=2, update_epochs=2,
 keys = jax.random.split(jax.random.PRNGKey(3), 3)
 calls = []
 mesh = body_mesh()
-split = jax.jit(make_train(env, config, mesh=mesh, progress=lambda i, n: calls.append((int(i), int(n)))))
+split = jax.jit(make_train(env, config, mesh=mesh, progress=lambda n: calls.append(int(n))))
 a = split(keys, params)  # 3 members padded to 4: 2 per device
-b_controllers, _, b = train(keys, env, params, config)  # the host loop, the same 3 on one device
-assert a["fitness"].shape == (3,) and calls == [(0, 1), (1, 2), (2, 2)], (a["fitness"].shape, calls)
-assert a["learner"].env_state.sim.pos.dtype == jnp.float64 and a["learner"].obs_rms.mean.dtype == jnp.float64
-assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(a["learner"].params))
+host_loop = train(keys, env, params, config)  # the host loop, the same 3 on one device
+b_controllers, _, b = host_loop
+assert a.fitness.shape == (3,) and calls == [1, 2, 2], (a.fitness.shape, calls)
+learner = a.metrics["learner"]
+assert learner.env_state.sim.pos.dtype == jnp.float64 and learner.obs_rms.mean.dtype == jnp.float64
+assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(learner.params))
 
 member = lambda params, m: jax.tree.map(lambda x: x[m], params)
-first = lambda out: np.stack([np.asarray(out[k])[:, 0] for k in ("policy_loss", "value_loss", "entropy")])
-np.testing.assert_allclose(first(a), first(b), rtol=1e-5, atol=1e-6)
-worst = max(diff(member(a["controllers"].params, m), member(b_controllers.params, m)) for m in range(3))
+first = lambda m: np.stack([np.asarray(m[k])[:, 0] for k in ("policy_loss", "value_loss", "entropy")])
+np.testing.assert_allclose(first(a.metrics), first(b), rtol=1e-5, atol=1e-6)
+worst = max(diff(member(a.controllers.params, m), member(b_controllers.params, m)) for m in range(3))
 print("spread", worst)
 assert worst <= spread, worst
 # negative control: another member's result is far outside that spread
-other = diff(member(a["controllers"].params, 0), member(b_controllers.params, 2))
+other = diff(member(a.controllers.params, 0), member(b_controllers.params, 2))
 print("other member", other)
 assert other > 10 * spread
 # the host loop over the same sharded programs gives the same bits: controllers, fitness and curves
 c, f, m = train(keys, env, params, config, mesh=mesh)
-assert diff(c, a["controllers"]) == 0.0 and np.array_equal(f, np.asarray(a["fitness"]))
+assert diff(c, a.controllers) == 0.0 and np.array_equal(f, np.asarray(a.fitness))
 for k in ("policy_loss", "value_loss", "train_return", "learning_rate", "eval_return"):
-    np.testing.assert_array_equal(np.asarray(a[k]), m[k])
-assert np.asarray(a["eval_updates"]).tolist() == m["eval_updates"].tolist() == [0, 2, 4]
+    np.testing.assert_array_equal(np.asarray(a.metrics[k]), m[k])
+assert np.asarray(a.metrics["eval_updates"]).tolist() == m["eval_updates"].tolist() == [0, 2, 4]
+assert type(host_loop) is type(a)  # one result type: the host loop's is a TrainResult too
 print("OK")
 """
 # A member trained on 2 host devices (2 per device, one a padding copy) against the same 3 members on

@@ -227,3 +227,16 @@ def test_cli_writes_results_and_loadable_controllers(tmp_path, capsys):
         main(["--task", "Walker-v9", "--bodies", bodies, "--out", str(out)])
     with pytest.raises(SystemExit):
         main(["--task", "Walker-v0", "--bodies", "[[[0, 0], [0, 0]]]", "--out", str(out)])
+
+
+def test_typed_keys_give_the_legacy_member_keys():
+    """train and make_train take one key or one per member, typed (jax.random.key) or legacy (PRNGKey):
+    both kinds give the same raw member keys, so the same training."""
+    from misco_jax.rl.ppo import _member_keys
+
+    one_t, one_l = _member_keys(jax.random.key(1), 3), _member_keys(jax.random.PRNGKey(1), 3)
+    np.testing.assert_array_equal(one_t, one_l)
+    many = jax.random.split(jax.random.key(2), 3)
+    np.testing.assert_array_equal(_member_keys(many, 3), jax.random.key_data(many))
+    with pytest.raises(ValueError, match="one per body"):
+        _member_keys(jax.random.split(jax.random.key(2), 4), 3)

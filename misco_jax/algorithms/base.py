@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import abc
 import dataclasses
+import functools
 import time
 from typing import Callable
 
@@ -28,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from misco_jax.bodies import SHAPE, body_hash
+from misco_jax.keys import raw_key
 from misco_jax.rl.config import PPOConfig
 from misco_jax.sim.numerics import with_x64
 
@@ -108,6 +110,9 @@ class Algorithm(abc.ABC):
         for name in ("init", "ask", "tell"):
             if name in cls.__dict__:
                 setattr(cls, name, with_x64(cls.__dict__[name]))
+        if "init" in cls.__dict__:  # a typed key becomes its raw data, so states and checkpoints are plain arrays
+            init = cls.__dict__["init"]
+            setattr(cls, "init", functools.wraps(init)(lambda self, key: init(self, raw_key(key))))
 
     @abc.abstractmethod
     def init(self, key):
@@ -198,7 +203,7 @@ def ppo_evaluate(
         return Evaluation(np.zeros(0), np.zeros(0, bool), lambda i: {})
     env = misco_jax.make(task, physics=ppo.physics)
     env_params = env.make_batch_params(list(bodies))
-    keys = jnp.stack([jax.random.PRNGKey(ppo_seed)] * n)
+    keys = jnp.stack([jax.random.key_data(jax.random.key(ppo_seed))] * n)
     controllers, fitness, metrics = ppo_train(keys, env, env_params, ppo, progress=progress, mesh=mesh)
     failed = failed_members(fitness, controllers, metrics)
     fitness = np.where(failed, np.nan, np.asarray(fitness, np.float64))

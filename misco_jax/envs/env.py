@@ -12,6 +12,7 @@ from flax import struct
 
 from misco_jax.envs import observations as ob
 from misco_jax.envs.spaces import box
+from misco_jax.keys import raw_key
 from misco_jax.envs.tasks import INSTABILITY_PENALTY, Snapshot, TaskSpec, catcher_layout, get_task
 from misco_jax.sim.numerics import mul, with_x64
 from misco_jax.sim import PHYSICS, fast, physics
@@ -233,6 +234,7 @@ class Env:
     @with_x64
     def draw_layout(self, key) -> jnp.ndarray:
         """Catcher's random offsets (dx in -6..4, then dy in 0..5) from the key; 0 for other tasks."""
+        key = raw_key(key)
         n = self.terrain.layout_offsets.shape[0]
         if n == 1:
             return jnp.int32(0)
@@ -246,6 +248,7 @@ class Env:
     def reset_to_layout(self, layout, params: EnvParams, key=None, goals=None):
         """(obs, state) at the start of an episode in a given layout. BidirectionalWalker-v0 draws its
         goals from `key` (a fixed key where None), unless `goals` lists them (voxel x positions)."""
+        key = None if key is None else raw_key(key)
         state = self._initial_state(layout, params, key, goals)
         snap = dataclasses.replace(self._snapshot(state.sim, params, layout), memo=state.memo)
         return self._observe(snap, state.sim, params), state
@@ -253,7 +256,8 @@ class Env:
     @with_x64
     def reset(self, key, params: EnvParams):
         """(obs, state) at the start of an episode. Catcher's layout and BidirectionalWalker's goals are
-        drawn from `key`."""
+        drawn from `key` (typed or legacy)."""
+        key = raw_key(key)
         return self.reset_to_layout(self.draw_layout(key), params, jax.random.fold_in(key, 1))
 
     @with_x64

@@ -32,6 +32,7 @@ from flax import struct
 
 from misco_jax import tracing
 from misco_jax.envs.compat import unwrap
+from misco_jax.keys import raw_key
 from misco_jax.envs.env import ACTION_HIGH, ACTION_LOW, Env, EnvParams, EnvState
 from misco_jax.rl import networks as nets
 from misco_jax.rl.config import PPOConfig, PPOHyperparams, lr_at
@@ -80,11 +81,17 @@ class LearnerState:
     contact_overflow: jnp.ndarray  # () sticky: a contact buffer overflowed in some training episode
 
 
-@dataclasses.dataclass
+@struct.dataclass
 class TrainResult:
+    """What `train` and `make_train` return (a pytree, so it leaves `jit` and `vmap`; it also unpacks
+    as `controllers, fitness, metrics = ...`)."""
+
     controllers: Controller  # leading population axis
-    fitness: np.ndarray  # (B,) under config.protocol
-    metrics: dict  # numpy arrays; see train()
+    fitness: jnp.ndarray  # (B,) under config.protocol
+    metrics: dict  # per-update curves and the evaluation results; see train()
+
+    def __iter__(self):
+        return iter((self.controllers, self.fitness, self.metrics))
 
 
 def _optimizer(hyper: PPOHyperparams, lr) -> optax.GradientTransformation:
@@ -442,18 +449,18 @@ def make_train(env: Env, config: PPOConfig, *, progress=None, mesh=None):
     key: one PRNG key (split per member) or (B, 2) per-member keys. env_params: a population from
     env.make_batch_params. hyper: PPOHyperparams with scalar or (B,) fields (default: config.hyper);
     validate concrete values with `hyper.validate()` first (traced values cannot be checked).
-    progress: optional callable(block, updates_in_block), called through `jax.debug.callback` after
-    each block (also under jit; under vmap, once per vmapped instance). mesh: a 'bodies' mesh
+    progress: optional callable(updates), the updates just done, called through `jax.debug.callback`
+    after each block (also under jit; under vmap, once per vmapped instance), as `train` calls it. mesh: a 'bodies' mesh
     (sharding.body_mesh) to train one slice of the population per device (`shard_map`); a population
     that does not split evenly is padded with copies of member 0 whose results are dropped, and
     progress is reported by the first device.
 
-    Returns a dict of arrays with a leading member axis B: controllers (a Controller pytree), fitness
-    (B,), and the curves of train() (each (B, num_updates)), eval_return (B, n_evals), final_return,
-    episodes, contact_overflow, and learner (the final LearnerState); eval_updates (n_evals,) is the
-    same for every member. Without a mesh the result equals `train()`'s (the host loop over the same
-    blocks) bit for bit; a member's result depends on its batch (size, split) only through float32
-    rounding (see DEVELOPERS.md)."""
+    Returns a TrainResult, as `train` does, of arrays with a leading member axis B: controllers (a
+    Controller pytree), fitness (B,), and metrics: the curves of train() (each (B, num_updates)),
+    eval_return (B, n_evals), final_return, episodes, contact_overflow, and learner (the final
+    LearnerState); metrics["eval_updates"] (n_evals,) is the same for every member. Without a mesh the
+    result equals `train()`'s (the host loop over the same blocks) bit for bit; a member's result depends on its
+    batch (size, split) only through float32 rounding (see DEVELOPERS.md)."""
     env = unwrap(env)  # an env through FiveTupleEnv or a gymnax wrapper trains as the env itself
     blocks = config.blocks()
     static = dataclasses.replace(config, hyper=PPOHyperparams())
@@ -465,9 +472,9 @@ def make_train(env: Env, config: PPOConfig, *, progress=None, mesh=None):
     init, block, fin = _population_programs(env, static)
     axes = Env.batch_axes()
 
-    def report(i, n, device):
+    def report(n, device):
         if device == 0:
-            progress(i, n)
+            progress(n)
 
     def population_fn(keys, env_params, hyper):
         population = int(keys.shape[0])
@@ -479,23 +486,21 @@ def make_train(env: Env, config: PPOConfig, *, progress=None, mesh=None):
             ls, metrics, score = block(ls, env_params, hyper, eval_keys, n, mode)
             if progress is not None:
                 device = jax.lax.axis_index(AXIS) if mesh is not None else 0
-                jax.debug.callback(report, i, n, device)
+                jax.debug.callback(report, n, device)
             return ls, (metrics, score)
 
         ls, (curves, scores) = jax.lax.scan(one_block, ls, (jnp.arange(len(blocks)), n_active, modes))
         controllers, fitness, final_return = fin(ls, env_params, hyper, eval_keys)
         # curves: {name: (blocks, B, block_length)} -> (B, num_updates) of the real updates
         metrics = {k: jnp.moveaxis(v, 0, 1).reshape(population, -1)[:, keep] for k, v in curves.items()}
-        return dict(
-            controllers=controllers,
-            fitness=fitness,
+        metrics.update(
             final_return=final_return,
             eval_return=jnp.moveaxis(scores[evaluated], 0, 1),
             episodes=ls.episodes_done,
             contact_overflow=ls.contact_overflow,
             learner=ls,
-            **metrics,
         )
+        return TrainResult(controllers=controllers, fitness=fitness, metrics=metrics)
 
     if mesh is not None:
         population_fn = split_over_devices(population_fn, (0, axes, 0), mesh)
@@ -508,7 +513,7 @@ def make_train(env: Env, config: PPOConfig, *, progress=None, mesh=None):
         hyper = jax.tree.map(lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), (population,)), hyper)
         out = population_fn(*_padded((keys, env_params, hyper), (0, axes, 0), mesh))
         out = jax.tree.map(lambda x: x[:population], out)
-        return dict(out, eval_updates=jnp.asarray(eval_updates))
+        return out.replace(metrics=dict(out.metrics, eval_updates=jnp.asarray(eval_updates)))
 
     return train_fn
 
@@ -581,7 +586,7 @@ class PopulationTrainer:
                 eval_updates.append(first + n - 1)
                 eval_scores.append(host(score))
             if progress is not None:
-                progress(n, ls)
+                progress(n)
         controllers, fitness, final_return = jax.tree.map(host, finish(ls, env_params, hyper, eval_keys))
         metrics = {k: np.concatenate([c[k] for c in curves], axis=1) for k in METRICS}
         metrics.update(
@@ -611,14 +616,15 @@ def _population_params(env: Env, bodies) -> EnvParams:
 
 
 def _member_keys(key, population: int):
-    key = jnp.asarray(key)
-    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.key_data(key)
+    key = jnp.asarray(raw_key(key))
     if key.shape == (2,):
         return jax.random.split(key, population)
     if key.shape == (population, 2):
         return key
-    raise ValueError(f"key must be one PRNG key or one per body, shape ({population}, 2); got shape {key.shape}")
+    raise ValueError(
+        f"key must be one PRNG key or one per body (typed: shape ({population},), legacy: ({population}, 2)); "
+        f"got raw shape {key.shape}"
+    )
 
 
 @with_x64
@@ -632,12 +638,14 @@ def train(
     progress=None,
     mesh=None,
 ):
-    """Train one PPO controller per body, all at once. Returns (controllers, fitness, metrics).
+    """Train one PPO controller per body, all at once. Returns a TrainResult (controllers, fitness,
+    metrics), which also unpacks as `controllers, fitness, metrics = train(...)`.
 
     bodies: a list of material grids, or EnvParams from env.make_batch_params. key: one PRNG key (split
     per body) or a (B, 2) array of per-body keys; a member's result depends only on its own key, body
     and hyperparameters. hyper: PPOHyperparams whose fields are scalars or (B,) arrays (default
-    config.hyper). progress: optional callable(updates_done_in_block, learner_state) for progress bars.
+    config.hyper). progress: optional callable(updates), the updates just done, after each compiled
+    block (for progress bars; make_train calls it the same way).
 
     controllers: a Controller pytree with a leading body axis (the best evaluated one under max_eval,
     the last one under final). fitness: (B,) numpy. metrics: per-update curves of shape (B, updates)
@@ -647,8 +655,7 @@ def train(
     controller), episodes (B,), contact_overflow (B,) and env_steps."""
     env = unwrap(env)
     trainer, args = prepare(key, env, bodies, config, hyper, mesh=mesh)
-    result = trainer.run(*args, progress=progress)
-    return result.controllers, result.fitness, result.metrics
+    return trainer.run(*args, progress=progress)
 
 
 @with_x64
