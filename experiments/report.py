@@ -19,6 +19,7 @@ import misco_jax
 from misco_jax import metrics, viz
 from misco_jax.io import atomic_write_bytes
 from misco_jax.runs import FAILURE_POLICY, FORMAT, method_label
+from misco_jax.sim.numerics import with_x64
 
 # Row order and display names of the paper's tables (Fig. boxplot, Table MDS, Supp. Table ablation).
 MAIN_ALGOS = {
@@ -796,9 +797,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@with_x64  # host code in float64 for the call only: calling main() leaves the caller's process as it was
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
-    misco_jax.configure(x64=True)  # before any JAX computation: float64 host code, XLA-CPU flags
     try:
         report = make_report(args.runs, args.out, band=args.band, include_ablations=args.include_ablations)
     except ReportError as e:
@@ -809,4 +810,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    misco_jax.configure(x64=True)  # the process option, only as a command
     sys.exit(main())

@@ -24,6 +24,7 @@ from misco_jax.runs import (
 )
 from misco_jax.runtime import configure_command_line
 from misco_jax.sharding import population_mesh
+from misco_jax.sim.numerics import with_x64
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -62,6 +63,7 @@ def make_config(args, physics: str = "fast"):
     return build_config(args.algo, args.tasks, args.preset, args.generations, physics=physics, **algorithm_flags(args))
 
 
+@with_x64  # host code in float64 for the call only: calling main() leaves the caller's process as it was
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -75,7 +77,6 @@ def main(argv=None) -> int:
             config = make_config(args, physics)
     except ValueError as e:
         parser.error(str(e))
-    configure_command_line()
     try:
         run = Run(out, config, args.preset, args.seed, args.resume)
     except RunError as e:
@@ -119,4 +120,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    configure_command_line()  # the process options (cache, host devices, x64), only as a command
     sys.exit(main())

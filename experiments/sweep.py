@@ -40,6 +40,7 @@ from misco_jax.runs import (
 )
 from misco_jax.runtime import configure_command_line
 from misco_jax.sharding import population_mesh
+from misco_jax.sim.numerics import with_x64
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -75,6 +76,7 @@ def run_name(config, group: str, seed: int) -> str:
     return f"{config.algo}{suffix}-{group}-seed{seed}"
 
 
+@with_x64  # host code in float64 for the call only: calling main() leaves the caller's process as it was
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -90,7 +92,6 @@ def main(argv=None) -> int:
     if len(set(args.seeds)) != len(args.seeds):
         parser.error(f"seeds repeat: {args.seeds}")
     primary = jax.process_index() == 0
-    configure_command_line()
     runs = []
     try:
         for algo, group, seed in itertools.product(algos, groups, args.seeds):
@@ -140,4 +141,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
+    configure_command_line()  # the process options (cache, host devices, x64), only as a command
     sys.exit(main())

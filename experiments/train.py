@@ -22,6 +22,7 @@ from misco_jax.runtime import configure_command_line
 from misco_jax.sim.body import as_body_grid
 from misco_jax.sim.scene import Capacity
 from misco_jax.sharding import population_mesh
+from misco_jax.sim.numerics import with_x64
 
 
 def parse_bodies(text: str) -> list[np.ndarray]:
@@ -71,9 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@with_x64  # host code in float64 for the call only: calling main() leaves the caller's process as it was
 def main(argv=None) -> list[dict]:
     args = build_parser().parse_args(argv)
-    misco_jax.configure(x64=True)  # float64 host code (the command line configures the rest, below)
     try:
         bodies = parse_bodies(args.bodies)
         config = PPOConfig(

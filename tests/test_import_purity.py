@@ -151,3 +151,36 @@ def test_no_import_circle():
         if m not in state:
             visit(m, [m])
     assert not circles, circles
+
+
+def test_command_lines_configure_the_process_only_as_commands():
+    """`experiments.X.main()` called from Python leaves the caller's process as it was: the process
+    options (compilation cache, host devices, global x64) are set under `if __name__ == "__main__"`
+    only, and main() runs its host code under a scoped x64 (with_x64)."""
+    import ast
+
+    root = pathlib.Path(__file__).resolve().parent.parent / "experiments"
+    checked = 0
+    for path in sorted(root.glob("*.py")):
+        tree = ast.parse(path.read_text())
+        for fn in (n for n in tree.body if isinstance(n, ast.FunctionDef)):
+            calls = {ast.unparse(c.func) for c in ast.walk(fn) if isinstance(c, ast.Call)}
+            bad = {c for c in calls if c.split(".")[-1] in ("configure", "configure_command_line")}
+            bad |= {c for c in calls if c.endswith("config.update") or c == "jax.distributed.shutdown"}
+            assert not bad, f"{path.name}: {fn.name}() calls {bad}; set process options under __main__ only"
+            if fn.name == "main":
+                checked += 1
+    assert checked >= 4  # run, sweep, train, report
+    # and in a fresh process: main() of the report (an empty folder: it returns 2) changes no setting
+    code = (
+        "import json, os, tempfile, jax\n"
+        "from experiments import report\n"
+        "before = (jax.config.jax_enable_x64, os.environ.get('XLA_FLAGS'), jax.config.jax_compilation_cache_dir)\n"
+        "d = tempfile.mkdtemp()\n"
+        "assert report.main([d, '--out', os.path.join(d, 'r')]) == 2\n"
+        "after = (jax.config.jax_enable_x64, os.environ.get('XLA_FLAGS'), jax.config.jax_compilation_cache_dir)\n"
+        "assert before == after, (before, after)\n"
+        "print('OK')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=root.parent, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("OK"), proc.stdout + proc.stderr
