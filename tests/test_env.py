@@ -216,4 +216,3 @@ def test_typed_keys_act_like_legacy_keys(env, bodies):
     out_b = step(jax.random.PRNGKey(8), b_state, action, params)
     for x, y in zip(jax.tree.leaves(out_a), jax.tree.leaves(out_b)):
         np.testing.assert_array_equal(x, y)
-
