@@ -11,15 +11,11 @@ import pytest
 
 import misco_jax  # noqa: F401
 from misco_jax.algorithms import bo
-from misco_jax.algorithms.base import Evaluation, run_generation
+from misco_jax.algorithms.base import run_generation
 from misco_jax.bodies import codes as body_codes
 from misco_jax.bodies import is_valid, valid_mask
 from misco_jax.models import gp
-
-
-def fake_evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):
-    fitness = np.array([float(np.isin(b, (3, 4)).sum()) for b in bodies])
-    return Evaluation(fitness, np.zeros(len(bodies), bool), lambda i: None)
+from fakes import fake_evaluate
 
 
 def _matern_np(a, b, v, ell):

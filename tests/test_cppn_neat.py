@@ -9,13 +9,9 @@ import pytest
 
 import misco_jax  # noqa: F401
 from misco_jax.algorithms import cppn_neat, registry
-from misco_jax.algorithms.base import Evaluation, run_generation
+from misco_jax.algorithms.base import run_generation
 from misco_jax.bodies import body_hash, is_valid
-
-
-def fake_evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):
-    fitness = np.array([float(np.isin(b, (3, 4)).sum()) for b in bodies])
-    return Evaluation(fitness, np.zeros(len(bodies), bool), lambda i: None)
+from fakes import fake_evaluate
 
 
 def sigmoid5(z):

@@ -6,13 +6,9 @@ import pytest
 
 import misco_jax  # noqa: F401
 from misco_jax.algorithms import ga
-from misco_jax.algorithms.base import Evaluation, run_generation
+from misco_jax.algorithms.base import run_generation
 from misco_jax.bodies import body_hash, is_valid, mutate
-
-
-def _fake_evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):
-    fitness = np.array([float(np.isin(b, (3, 4)).sum()) for b in bodies])
-    return Evaluation(fitness, np.zeros(len(bodies), bool), lambda i: None)
+from fakes import fake_evaluate as _fake_evaluate
 
 
 def test_survivor_schedule_matches_evogym():

@@ -15,12 +15,12 @@ import pytest
 
 import misco_jax  # noqa: F401
 from misco_jax.algorithms import misco
-from misco_jax.algorithms.base import Evaluation, run_generation
+from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.eda import EDAPrograms
 from misco_jax.algorithms.pool import ab_select, add_to_pool, empty_pool
 from misco_jax.algorithms.propose import propose
 from misco_jax.bodies import is_valid
-from misco_jax.rl.config import PPOConfig
+from fakes import TINY_PPO, fake_evaluate as _fake_evaluate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -104,15 +104,6 @@ def test_bad_config_lists_choices():
         misco.MiscoConfig(algo="misco-c")
     with pytest.raises(ValueError, match="Walker-v0"):
         misco.MiscoConfig(tasks=("Walker-v9",))
-
-
-TINY_PPO = PPOConfig(num_envs=2, num_steps=8, num_minibatches=2, update_epochs=1, num_updates=1, eval_interval=100)
-
-
-def _fake_evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):
-    """A cheap stand-in for PPO (the loop's own logic is what this tests): fitness = actuator count."""
-    fitness = np.array([float(np.isin(b, (3, 4)).sum()) for b in bodies])
-    return Evaluation(fitness, np.zeros(len(bodies), bool), lambda i: None)
 
 
 # misco-a (one task, the VAE) also runs, with the same checks, in tests/test_optimisation.py

@@ -13,12 +13,12 @@ import pytest
 
 from misco_jax.algorithms import morphvae as algo_mod
 from misco_jax.algorithms.eda import EDAPrograms
-from misco_jax.algorithms.base import Evaluation, run_generation
+from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.pool import add_to_pool
 from misco_jax.bodies import is_valid
 from misco_jax.models import morphvae as m
 from misco_jax.models.mecvae import param_count
-from misco_jax.rl.config import PPOConfig
+from fakes import TINY_PPO, fake_evaluate as _fake_evaluate
 
 CFG = m.MorphVAEConfig(num_tasks=3)
 
@@ -90,14 +90,6 @@ def test_gradients_reach_the_samples(params):
         p, opt, _ = update(p, opt, jax.random.PRNGKey(i), bodies, tasks)
     sampled = m.sample_bodies(p, jax.random.PRNGKey(9), tasks, CFG)
     assert float(jnp.mean(sampled == 4)) > 0.8
-
-
-TINY_PPO = PPOConfig(num_envs=2, num_steps=8, num_minibatches=2, update_epochs=1, num_updates=1, eval_interval=100)
-
-
-def _fake_evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):
-    fitness = np.array([float(np.isin(b, (3, 4)).sum()) for b in bodies])
-    return Evaluation(fitness, np.zeros(len(bodies), bool), lambda i: None)
 
 
 def test_generation0_adam_reset_and_update_count():

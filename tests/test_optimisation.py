@@ -8,11 +8,10 @@ import pytest
 
 import misco_jax  # noqa: F401
 from misco_jax.algorithms import misco, morphvae
-from misco_jax.algorithms.base import Evaluation, run_generation
+from misco_jax.algorithms.base import run_generation
 from misco_jax.bodies import is_valid
-from misco_jax.rl.config import PPOConfig
+from fakes import TINY_PPO, evaluator
 
-TINY_PPO = PPOConfig(num_envs=2, num_steps=8, num_minibatches=2, update_epochs=1, num_updates=1, eval_interval=100)
 # the stand-in objective: actuator voxels where this walker has a voxel (at most 22)
 TARGET = np.array([[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 3, 3]])
 # Measured (seed 0, mean fitness of the generation): MISCO-A 9.7 -> 16.7 in 5 generations, MISCO-B
@@ -20,9 +19,7 @@ TARGET = np.array([[3, 3, 3, 3, 3], [3, 3, 3, 3, 3], [3, 3, 0, 3, 3], [3, 3, 0, 
 MIN_GAIN = 3.0
 
 
-def _pattern_evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):
-    fitness = np.array([float(np.sum(np.isin(b, (3, 4)) & (TARGET != 0))) for b in bodies])
-    return Evaluation(fitness, np.zeros(len(bodies), bool), lambda i: None)
+_pattern_evaluate = evaluator(lambda b: np.sum(np.isin(b, (3, 4)) & (TARGET != 0)))
 
 
 class _NoUpdate:

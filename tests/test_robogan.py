@@ -12,22 +12,16 @@ import pytest
 from flax import serialization
 
 from misco_jax.algorithms import robogan as algo_mod
-from misco_jax.algorithms.base import Evaluation, run_generation
+from misco_jax.algorithms.base import run_generation
 from misco_jax.algorithms.pool import add_to_pool
 from misco_jax.bodies import body_hash, is_valid
 from misco_jax.models import robogan as gan
-from misco_jax.rl.config import PPOConfig
+from fakes import TINY_PPO, fake_evaluate as _fake_evaluate
 
 GCFG = gan.GANConfig()
-TINY_PPO = PPOConfig(num_envs=2, num_steps=8, num_minibatches=2, update_epochs=1, num_updates=1, eval_interval=100)
 SINGLE = algo_mod.Config(pop_size=8, generations=3, gan_updates=10, batch_size=32, ppo=TINY_PPO)
 _init = jax.jit(lambda key: gan.init_params(key, GCFG))
 _generate = jax.jit(lambda p, key: gan.generate(p, key, 7, GCFG))
-
-
-def _fake_evaluate(task, bodies, ppo, ppo_seed, mesh=None, progress=None):
-    fitness = np.array([float(np.isin(b, (3, 4)).sum()) for b in bodies])
-    return Evaluation(fitness, np.zeros(len(bodies), bool), lambda i: None)
 
 
 def test_generator_output_and_param_shapes():
