@@ -54,3 +54,23 @@ def cli_env():
     process, so a program one test's subprocess compiled is reused by the next (JAX keys the cache on the
     program, the XLA flags and the devices, so differently configured runs never share an entry)."""
     return dict(os.environ, MISCO_JAX_CACHE=_CACHE)
+
+
+# The heaviest files first: with `--dist loadfile` each file goes to a worker in collection order, so a
+# long file collected last would run alone at the end (the order of the rest is kept).
+HEAVY_FIRST = (
+    "test_report.py",
+    "test_parity_suite.py",
+    "test_make_train.py",
+    "test_misco.py",
+    "test_sweep.py",
+    "test_parity.py",
+    "test_ppo.py",
+    "test_fast.py",
+    "test_failures.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
