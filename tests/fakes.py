@@ -22,3 +22,14 @@ def evaluator(score):
 
 # fitness = the body's actuator count
 fake_evaluate = evaluator(lambda b: np.isin(b, (3, 4)).sum())
+
+
+def refused(main, args, capsys):
+    """(exit code, stderr) of a command line's `main(args)` run in this process, for its refusals: a
+    parser error exits with 2, a run error returns 2. main() configures nothing in the caller's process."""
+    capsys.readouterr()
+    try:
+        code = main(list(args))
+    except SystemExit as e:
+        code = e.code
+    return code, capsys.readouterr().err

@@ -20,7 +20,8 @@ from misco_jax.algorithms.eda import EDAPrograms
 from misco_jax.algorithms.pool import ab_select, add_to_pool, empty_pool
 from misco_jax.algorithms.propose import propose
 from misco_jax.bodies import is_valid
-from fakes import TINY_PPO, fake_evaluate as _fake_evaluate
+from experiments.run import main as run_main
+from fakes import TINY_PPO, refused, fake_evaluate as _fake_evaluate
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -154,7 +155,7 @@ def _evaluations(path):
         return [{k: r[k] for k in ("task", "generation", "body", "fitness")} for r in map(json.loads, fh)]
 
 
-def test_kill_and_resume_gives_the_same_run(tmp_path, cli_env):
+def test_kill_and_resume_gives_the_same_run(tmp_path, cli_env, capsys):
     base = ["--preset", "tiny", "--tasks", "Walker-v0", "--generations", "3", "--seed", "4"]
     full = tmp_path / "full"
     proc = _run_cli(base + ["--out", str(full)], cli_env)
@@ -198,9 +199,9 @@ def test_kill_and_resume_gives_the_same_run(tmp_path, cli_env):
     for f in latest.rglob("*"):
         if f.is_file() and f.stat().st_size > 0 and "ocdbt" in str(f):
             f.write_bytes(b"garbage")
-    proc = _run_cli(base + ["--out", str(killed), "--resume"], cli_env)
-    out, err = proc.communicate(timeout=900)
-    assert proc.returncode == 2 and "corrupt" in err
+    # the refusals run in this process (main() configures nothing in its caller)
+    code, err = refused(run_main, ["--no-progress"] + base + ["--out", str(killed), "--resume"], capsys)
+    assert code == 2 and "corrupt" in err, err[-2000:]
     assert (killed / "evaluations.jsonl").read_bytes() == before
 
     # different flags on resume, an existing run without --resume, and unknown names are refused
@@ -210,6 +211,5 @@ def test_kill_and_resume_gives_the_same_run(tmp_path, cli_env):
         (["--tasks", "Walker-v9", "--out", str(tmp_path / "x")], "Climber-v0"),
         (["--algo", "misco-z", "--out", str(tmp_path / "y")], "misco-b-no-vae"),
     ]:
-        proc = _run_cli(args, cli_env)
-        out, err = proc.communicate(timeout=300)
-        assert proc.returncode == 2 and message in err, (args, err[-2000:])
+        code, err = refused(run_main, ["--no-progress"] + args, capsys)
+        assert code == 2 and message in err, (args, err[-2000:])

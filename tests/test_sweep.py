@@ -65,31 +65,13 @@ def test_sweep_resume_of_a_finished_sweep_changes_nothing(sweep, cli_env):
     assert {n: (sweep / n / "evaluations.jsonl").read_bytes() for n in runs} == before
 
 
-def test_sweep_refuses_an_existing_sweep_without_resume(sweep):
-    env = dict(os.environ)
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "experiments.sweep",
-            "--algos",
-            "misco-a",
-            "--groups",
-            "Walker-v0",
-            "--seeds",
-            "0",
-            "--preset",
-            "tiny",
-            "--out",
-            str(sweep),
-        ],
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 2 and "already holds a run" in proc.stderr
+def test_sweep_refuses_an_existing_sweep_without_resume(sweep, capsys):
+    from experiments.sweep import main as sweep_main
+    from fakes import refused
+
+    args = ["--algos", "misco-a", "--groups", "Walker-v0", "--seeds", "0", "--preset", "tiny", "--out", str(sweep)]
+    code, err = refused(sweep_main, args, capsys)
+    assert code == 2 and "already holds a run" in err, err[-2000:]
 
 
 def test_every_algorithm_runs_end_to_end_and_the_report_reads_them(sweep, tmp_path):
