@@ -329,3 +329,102 @@ def acr_curve(best_per_generation: ArrayLike, f_star: float) -> np.ndarray:
 def acr(best_per_generation: ArrayLike, f_star: float) -> float:
     """ACR_K = 1 - (e_K / e_0)^(1/K) at the last generation K; see `acr_curve` for definitions and edge cases."""
     return float(acr_curve(best_per_generation, f_star)[-1])
+
+
+# ------------------------------------------------------------------------------------------- comparisons
+def a12(x: ArrayLike, y: ArrayLike) -> float:
+    """Vargha and Delaney's A12: P(X > Y) + P(X = Y) / 2 over every pair (0.5: no effect, 1: X always
+    larger). Large effects are about A12 >= 0.71 or <= 0.29."""
+    x, y = _finite_array(x, "x"), _finite_array(y, "y")
+    if x.size == 0 or y.size == 0:
+        raise ValueError("a12 needs at least one value in each sample")
+    gt = (x[:, None] > y[None]).mean()
+    eq = (x[:, None] == y[None]).mean()
+    return float(gt + 0.5 * eq)
+
+
+def a12_interval(x: ArrayLike, y: ArrayLike, key_seed: int = 0, level: float = 0.95, n: int = 4000):
+    """A percentile bootstrap interval for A12 (each sample resampled on its own), as (low, high)."""
+    x, y = _finite_array(x, "x"), _finite_array(y, "y")
+    rng = np.random.default_rng(key_seed)
+    xs = x[rng.integers(0, x.size, size=(n, x.size))]
+    ys = y[rng.integers(0, y.size, size=(n, y.size))]
+    gt = (xs[:, :, None] > ys[:, None, :]).mean(axis=(1, 2))
+    eq = (xs[:, :, None] == ys[:, None, :]).mean(axis=(1, 2))
+    lo, hi = np.quantile(gt + 0.5 * eq, ((1 - level) / 2, 1 - (1 - level) / 2))
+    return float(lo), float(hi)
+
+
+def _midranks(v: np.ndarray) -> np.ndarray:
+    order = np.argsort(v, kind="stable")
+    ranks = np.empty(v.size)
+    sv = v[order]
+    i = 0
+    while i < v.size:
+        j = i
+        while j + 1 < v.size and sv[j + 1] == sv[i]:
+            j += 1
+        ranks[order[i : j + 1]] = (i + j) / 2 + 1
+        i = j + 1
+    return ranks
+
+
+def mann_whitney_u(x: ArrayLike, y: ArrayLike, exact_limit: int = 200_000):
+    """Two-sided Mann-Whitney U test: (U of x, p). Exact (every split of the pooled midranks, ties
+    included) when there are at most `exact_limit` splits, else the normal approximation with the tie
+    correction and a continuity correction."""
+    import itertools
+    import math
+
+    x, y = _finite_array(x, "x"), _finite_array(y, "y")
+    n1, n2 = x.size, y.size
+    if n1 == 0 or n2 == 0:
+        raise ValueError("mann_whitney_u needs at least one value in each sample")
+    ranks = _midranks(np.concatenate([x, y]))
+    u = float(ranks[:n1].sum() - n1 * (n1 + 1) / 2)
+    mean = n1 * n2 / 2
+    if math.comb(n1 + n2, n1) <= exact_limit:
+        totals = np.array([ranks[list(c)].sum() for c in itertools.combinations(range(n1 + n2), n1)])
+        us = totals - n1 * (n1 + 1) / 2
+        dev = abs(u - mean)
+        p = float(np.mean(np.abs(us - mean) >= dev - 1e-9))
+        return u, min(1.0, p)
+    _, counts = np.unique(ranks, return_counts=True)
+    n = n1 + n2
+    var = n1 * n2 / 12 * ((n + 1) - (counts**3 - counts).sum() / (n * (n - 1)))
+    if var <= 0:
+        return u, 1.0
+    z = (abs(u - mean) - 0.5) / math.sqrt(var)
+    return u, float(min(1.0, math.erfc(max(z, 0.0) / math.sqrt(2))))
+
+
+def holm(p_values: ArrayLike) -> np.ndarray:
+    """Holm's step-down adjustment of a family of p-values (same order as given)."""
+    p = _finite_array(p_values, "p_values")
+    m = p.size
+    order = np.argsort(p, kind="stable")
+    adjusted = np.empty(m)
+    running = 0.0
+    for i, k in enumerate(order):
+        running = max(running, min(1.0, (m - i) * p[k]))
+        adjusted[k] = running
+    return adjusted
+
+
+def mean_interval(samples: ArrayLike, level: float = 0.95):
+    """(mean, low, high): Student's t interval of the mean over the first axis (e.g. seeds); with one
+    sample the interval is the mean itself."""
+    import math
+
+    s = np.asarray(samples, np.float64)
+    n = s.shape[0]
+    mean = s.mean(axis=0)
+    if n < 2:
+        return mean, mean, mean
+    # two-sided t quantiles for small n (level 0.95), else the normal one
+    t95 = {2: 12.706, 3: 4.303, 4: 3.182, 5: 2.776, 6: 2.571, 7: 2.447, 8: 2.365, 9: 2.306, 10: 2.262}
+    if abs(level - 0.95) > 1e-12:
+        raise ValueError("mean_interval supports level=0.95")
+    t = t95.get(n, 1.96 + 2.4 / max(n - 1, 1))
+    half = t * s.std(axis=0, ddof=1) / math.sqrt(n)
+    return mean, mean - half, mean + half

@@ -38,7 +38,9 @@ PRESETS = {
         ppo=PPOConfig(num_envs=2, num_steps=16, num_minibatches=2, update_epochs=1, num_updates=2, eval_interval=1000),
     ),
 }
-PRESET_TASKS = {"paper": "g1", "smoke": "Walker-v0", "tiny": "g1"}  # --tasks when not given
+# the CPU study's budget (experiments/study.py): 100 evaluations per task of 20 PPO updates, every algorithm
+PRESETS["study-cpu"] = dict(pop_size=10, generations=10, ppo=PPOConfig(num_updates=20))
+PRESET_TASKS = {"paper": "g1", "smoke": "Walker-v0", "tiny": "g1", "study-cpu": "g1"}
 FORMAT = 1  # run-directory layout version, checked on --resume
 FAILURE_POLICY = (
     "a training that fails (a non-finite loss, controller parameter or return) is logged as fitness "

@@ -277,3 +277,30 @@ def test_fitness_validation(fn):
         fn(3.0)
     with pytest.raises(ValueError, match="numeric"):
         fn(["a", "b"])
+
+
+def test_a12_mann_whitney_and_holm_on_hand_computed_cases():
+    from misco_jax.metrics import a12, a12_interval, holm, mann_whitney_u, mean_interval
+
+    assert a12([4, 5, 6], [1, 2, 3]) == 1.0 and a12([1, 2, 3], [4, 5, 6]) == 0.0
+    assert a12([1, 2, 3], [1, 2, 3]) == 0.5
+    assert a12([2, 2], [1, 2]) == 0.75  # pairs: > 2 of 4, = 2 of 4 -> 0.5 + 0.25
+    # complete separation of 5 and 5: exactly 2 of the C(10, 5) = 252 splits are as extreme
+    u, p = mann_whitney_u([1, 2, 3, 4, 5], [6, 7, 8, 9, 10])
+    assert u == 0.0 and p == pytest.approx(2 / 252)
+    assert mann_whitney_u([1.0, 2, 3], [1, 2, 3]) == (4.5, 1.0)
+    # with 3 seeds no two-sided test gets below 0.1 (2 of C(6, 3) = 20 splits)
+    assert mann_whitney_u([1, 2, 3], [4, 5, 6])[1] == pytest.approx(0.1)
+    # the normal approximation agrees with the exact test where both apply
+    rng = np.random.default_rng(0)
+    x, y = rng.normal(0, 1, 9), rng.normal(1, 1, 9)
+    exact = mann_whitney_u(x, y)[1]
+    approx = mann_whitney_u(x, y, exact_limit=0)[1]
+    assert abs(exact - approx) < 0.02, (exact, approx)
+    np.testing.assert_allclose(holm([0.01, 0.04, 0.03]), [0.03, 0.06, 0.06])
+    np.testing.assert_allclose(holm([0.5, 0.001]), [0.5, 0.002])
+    lo, hi = a12_interval([4, 5, 6, 7], [1, 2, 3, 5])
+    assert 0.5 < lo <= a12([4, 5, 6, 7], [1, 2, 3, 5]) <= hi <= 1.0
+    m, lo, hi = mean_interval(np.array([[1.0, 2.0], [3.0, 2.0]]))
+    np.testing.assert_allclose(m, [2.0, 2.0])
+    np.testing.assert_allclose(hi - m, [12.706 * np.sqrt(2) / np.sqrt(2), 0.0])
