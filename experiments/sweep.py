@@ -16,12 +16,14 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import itertools
+import json
 import os
 import sys
 import time
 
 import misco_jax  # noqa: F401
 import jax
+import numpy as np
 
 from misco_jax.algorithms import registry
 from misco_jax.algorithms.base import run_generation
@@ -65,6 +67,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--coordinator", default=None, help="HOST:PORT of process 0, for a multi-host sweep")
     p.add_argument("--num-processes", type=int, default=None)
     p.add_argument("--process-id", type=int, default=None)
+    p.add_argument(
+        "--heartbeat-timeout",
+        type=int,
+        default=30,
+        help="seconds without a heartbeat before jax.distributed declares a process lost and stops the rest",
+    )
+    p.add_argument(
+        "--init-timeout", type=int, default=60, help="seconds to wait for every process to join the coordinator"
+    )
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -76,6 +87,56 @@ def run_name(config, group: str, seed: int) -> str:
     return f"{config.algo}{suffix}-{group}-seed{seed}"
 
 
+def job_fingerprint(argv) -> str:
+    """A hash of the sweep's flags (less --process-id) and of the package's source: every process of a
+    distributed sweep must run the same code with the same flags."""
+    import hashlib
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    if "--process-id" in args:
+        i = args.index("--process-id")
+        del args[i : i + 2]
+    args = [a for a in args if not a.startswith("--process-id=")]
+    h = hashlib.sha256(json.dumps(args).encode())
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    for folder in ("misco_jax", "experiments"):
+        for dirpath, _, files in sorted(os.walk(os.path.join(root, folder))):
+            for f in sorted(files):
+                if f.endswith(".py"):
+                    path = os.path.join(dirpath, f)
+                    h.update(os.path.relpath(path, root).encode())
+                    with open(path, "rb") as fh:
+                        h.update(fh.read())
+    return h.hexdigest()
+
+
+def start_distributed(args, argv) -> None:
+    """jax.distributed over CPU collectives (gloo on a CPU; GPUs use their own), with a heartbeat that
+    stops every process soon after one is lost; then every process checks that all run the same code
+    with the same flags (a mismatch exits every process with status 2, naming the odd ones)."""
+    from jax.experimental import multihost_utils
+
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    jax.distributed.initialize(
+        args.coordinator,
+        args.num_processes,
+        args.process_id,
+        initialization_timeout=args.init_timeout,
+        heartbeat_timeout_seconds=args.heartbeat_timeout,
+    )
+    mine = np.frombuffer(bytes.fromhex(job_fingerprint(argv))[:16], np.uint8)
+    every = np.asarray(multihost_utils.process_allgather(mine)).reshape(args.num_processes, -1)
+    odd = [i for i in range(args.num_processes) if not np.array_equal(every[i], every[0])]
+    if odd:
+        print(
+            f"error: process(es) {odd} run other code or other flags than process 0 (the hash of the "
+            "flags and of the misco_jax and experiments sources differs); start every process from the "
+            "same checkout with the same command",
+            file=sys.stderr,
+        )
+        raise SystemExit(2)
+
+
 @with_x64  # host code in float64 for the call only: calling main() leaves the caller's process as it was
 def main(argv=None) -> int:
     parser = build_parser()
@@ -83,7 +144,7 @@ def main(argv=None) -> int:
     if args.coordinator is not None:
         if args.num_processes is None or args.process_id is None:
             parser.error("--coordinator needs --num-processes and --process-id")
-        jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+        start_distributed(args, argv)
     algos = [a.strip() for a in args.algos.split(",") if a.strip()]
     groups = [g.strip() for g in args.groups.split(",") if g.strip()]
     bad = [a for a in algos if a not in registry.ALGORITHMS]
