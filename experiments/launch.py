@@ -28,7 +28,13 @@ import sys
 import threading
 import time
 
-BIND_ERRORS = ("address already in use", "failed to bind", "could not start the coordination service")
+BIND_ERRORS = (
+    "cannot listen on",
+    "address already in use",
+    "failed to bind",
+    "failed to start rpc server",
+    "failed to add port",
+)
 PORT_TRIES = 3
 
 

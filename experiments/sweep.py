@@ -117,13 +117,38 @@ def start_distributed(args, argv) -> None:
     from jax.experimental import multihost_utils
 
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
-    jax.distributed.initialize(
-        args.coordinator,
-        args.num_processes,
-        args.process_id,
-        initialization_timeout=args.init_timeout,
-        heartbeat_timeout_seconds=args.heartbeat_timeout,
-    )
+    if args.process_id == 0:  # a taken port makes the coordinator fail (or crash) inside XLA: say so first
+        import socket
+
+        host, _, port = args.coordinator.rpartition(":")
+        try:
+            with socket.socket(socket.AF_INET6 if ":" in host.strip("[]") else socket.AF_INET) as s:
+                s.bind(("::" if ":" in host.strip("[]") else "", int(port)))
+        except (OSError, ValueError) as e:
+            print(
+                f"error: the coordinator cannot listen on {args.coordinator} (is the port taken?): {e}", file=sys.stderr
+            )
+            raise SystemExit(2) from None
+    try:
+        jax.distributed.initialize(
+            args.coordinator,
+            args.num_processes,
+            args.process_id,
+            initialization_timeout=args.init_timeout,
+            heartbeat_timeout_seconds=args.heartbeat_timeout,
+        )
+    except Exception as e:  # JAX raises its runtime error types; the message says which case this is
+        if args.process_id == 0 and "rpc server" in str(e).lower():
+            print(
+                f"error: the coordinator cannot listen on {args.coordinator} (is the port taken?): {e}", file=sys.stderr
+            )
+        else:
+            print(
+                f"error: process {args.process_id} could not join the job at {args.coordinator} within "
+                f"{args.init_timeout} s: {e}",
+                file=sys.stderr,
+            )
+        raise SystemExit(2) from None
     mine = np.frombuffer(bytes.fromhex(job_fingerprint(argv))[:16], np.uint8)
     every = np.asarray(multihost_utils.process_allgather(mine)).reshape(args.num_processes, -1)
     odd = [i for i in range(args.num_processes) if not np.array_equal(every[i], every[0])]

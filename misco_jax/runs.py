@@ -180,13 +180,27 @@ class RunDir:
         return os.path.join(self.path, *parts)
 
     def manager(self):
+        """The checkpoint manager. In a multi-process job each process acts alone (orbax's
+        `active_processes` is just this one), so process 0 saves without cross-process barriers and every
+        process reads the shared folder by itself: no barrier can wait on a process that never saves."""
         import orbax.checkpoint as ocp
 
-        return ocp.CheckpointManager(os.path.abspath(self.ckpt), options=ocp.CheckpointManagerOptions(max_to_keep=2))
+        options = ocp.CheckpointManagerOptions(max_to_keep=2)
+        if jax.process_count() > 1:
+            me = jax.process_index()
+            options = ocp.CheckpointManagerOptions(
+                max_to_keep=2,
+                multiprocessing_options=ocp.options.MultiprocessingOptions(primary_host=me, active_processes={me}),
+            )
+        return ocp.CheckpointManager(os.path.abspath(self.ckpt), options=options)
 
     def save_state(self, state) -> None:
         import orbax.checkpoint as ocp
 
+        if jax.process_count() > 1:
+            if jax.process_index() != 0:  # every process holds the same state; process 0 writes it
+                return
+            state = jax.device_get(state)  # host arrays: orbax refuses single-device arrays across processes
         mgr = self.manager()
         mgr.save(int(state.generation), args=ocp.args.StandardSave(state), force=True)
         mgr.wait_until_finished()
@@ -199,6 +213,8 @@ class RunDir:
         step_ = mgr.latest_step()
         if step_ is None:
             raise RuntimeError(f"{self.ckpt}: no checkpoint to resume from")
+        if jax.process_count() > 1:
+            template = jax.device_get(template)  # restored as host arrays, as process 0 saved them
         abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
         try:
             state = mgr.restore(step_, args=ocp.args.StandardRestore(abstract))
