@@ -216,7 +216,19 @@ def main(argv=None) -> int:
         active = [r for r in runs if not r.done]
         if not active:
             break
-        results = run_generation([(r.algo, r.state) for r in active], mesh=mesh)
+        try:
+            results = run_generation([(r.algo, r.state) for r in active], mesh=mesh)
+        except Exception as e:  # a lost process shows up as a failed collective in the others
+            if jax.process_count() > 1:
+                print(
+                    f"error: process {jax.process_index()} lost contact with the distributed sweep ({e}); "
+                    "JAX's coordinator names the lost process below. Every finished generation is "
+                    "checkpointed: start every process again with --resume",
+                    file=sys.stderr,
+                    flush=True,
+                )
+                return 3
+            raise
         for run, (state, report) in zip(active, results):
             log(run.record_generation(state, report))
     for run in runs:
