@@ -352,6 +352,9 @@ def main(argv=None) -> dict:
                 "device": jax.devices()[0].platform,
                 "machine": machine_name(),
                 "fma": fma,
+                "affinity_cores": len(
+                    os.sched_getaffinity(0)
+                ),  # 1 under taskset -c N: one core, whatever XLA's threads
                 "devices": a.devices,
                 "processes": a.processes,
                 "env_steps_per_s": statistics.median(ours),
@@ -379,7 +382,18 @@ def main(argv=None) -> dict:
                 write_result(
                     "sim_throughput",
                     row,
-                    key=("machine", "task", "batch", "precision", "physics", "device", "fma", "devices", "processes"),
+                    key=(
+                        "machine",
+                        "task",
+                        "batch",
+                        "precision",
+                        "physics",
+                        "device",
+                        "fma",
+                        "devices",
+                        "processes",
+                        "affinity_cores",
+                    ),
                 )
     out = rows[0] if len(rows) == 1 else {"rows": rows, **rows[-1]}
     if a.json:
