@@ -9,19 +9,11 @@ import pytest
 
 import misco_jax
 from conftest import DATA, FIRST_NINE
+from misco_jax.parity import CHECK as PARITY_CHECK
 
 CASES = sorted(glob.glob(os.path.join(DATA, "parity", "*.npz")))
-# the `check` parity level's targets (misco_jax.parity), applied to this subset
-CHECK = {
-    "pos_short_median": 1e-3,
-    "pos_short_p90": 2e-2,
-    "com_end_median": 0.10,
-    "com_end_p90": 0.50,
-    "reward_median": 0.05,
-    "reward_p90": 1.00,
-    "obs_short_median": 1e-2,
-    "obs_reset_p90": 5e-3,
-}
+# the `check` parity level's targets (one home: misco_jax.parity), applied to this subset
+CHECK = {k: v for k, v in PARITY_CHECK.items() if k != "length_match"}
 
 
 def _replay(ref):
