@@ -136,6 +136,9 @@ def start_distributed(args, argv) -> None:
             args.process_id,
             initialization_timeout=args.init_timeout,
             heartbeat_timeout_seconds=args.heartbeat_timeout,
+            # at the end process 0 still writes every run's artefacts (pictures, GIFs, the exact re-score)
+            # while the others wait in JAX's shutdown barrier: give it time
+            shutdown_timeout_seconds=3600,
         )
     except Exception as e:  # JAX raises its runtime error types; the message says which case this is
         if args.process_id == 0 and "rpc server" in str(e).lower():
