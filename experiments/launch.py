@@ -137,7 +137,7 @@ def run(args, env=None) -> int:
 
     old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        for attempt in range(PORT_TRIES if args.port is None else 1):
+        for _ in range(PORT_TRIES if args.port is None else 1):
             port = args.port or free_port()
             argvs = [
                 [
