@@ -183,12 +183,27 @@ def main(argv=None) -> int:
     primary = jax.process_index() == 0
     runs = []
     try:
-        for algo, group, seed in itertools.product(algos, groups, args.seeds):
+        specs = list(itertools.product(algos, groups, args.seeds))
+        found = {
+            (a, g, s): os.path.exists(
+                os.path.join(
+                    args.out,
+                    run_name(build_config(a, g, args.preset, args.generations, **algorithm_flags(args)), g, s),
+                    "config.json",
+                )
+            )
+            for a, g, s in specs
+        }
+        if jax.process_count() > 1:  # every process has looked before process 0 writes anything
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices("sweep: run directories checked")
+        for algo, group, seed in specs:
             config = build_config(
                 algo, group, args.preset, args.generations, physics=args.physics or "fast", **algorithm_flags(args)
             )
             out = os.path.join(args.out, run_name(config, group, seed))
-            resume = args.resume and os.path.exists(os.path.join(out, "config.json"))
+            resume = args.resume and found[(algo, group, seed)]
             physics = recorded_physics(out, args.physics) if resume else (args.physics or "fast")
             if physics != config.ppo.physics:
                 config = build_config(

@@ -407,7 +407,8 @@ class Run:
             ckpt = os.path.isdir(run.ckpt) and os.listdir(run.ckpt)
             self.state = run.load_state(template) if ckpt else template
         else:
-            if os.path.exists(run.file("config.json")):
+            # only the writer checks: in a multi-process sweep process 0 may already have written it
+            if write and os.path.exists(run.file("config.json")):
                 raise RunError(f"{out} already holds a run; use --resume to continue it or choose another --out")
             if write:
                 os.makedirs(out, exist_ok=True)
