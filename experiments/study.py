@@ -140,7 +140,7 @@ def load_study_runs(out: str) -> dict:
     return fitness, bodies
 
 
-def rescore(study: Study, out: str, bodies: dict) -> dict:
+def rescore(study: Study, out: str, fitness: dict, bodies: dict) -> dict:
     """Each arm's `rescore_top` best distinct bodies per task (pooled over seeds), trained again in fast
     for `rescore_updates` updates, then one deterministic episode of each controller in exact."""
     from misco_jax.algorithms.base import ppo_evaluate
@@ -150,7 +150,6 @@ def rescore(study: Study, out: str, bodies: dict) -> dict:
     from misco_jax.runs import PRESETS, rollout_frames
     from misco_jax.sharding import population_mesh
 
-    fitness, _ = load_study_runs(out)
     results = {}
     for task in sorted(bodies):
         path = os.path.join(out, "rescore", f"{task}.json")
@@ -382,7 +381,7 @@ def main(argv=None) -> int:
 
     stage("report", report)
     fitness, bodies = load_study_runs(out)
-    rescored = stage("rescore", lambda: rescore(study, out, bodies))
+    rescored = stage("rescore", lambda: rescore(study, out, fitness, bodies))
     numbers = analyse(study, fitness, rescored)
     figures = figures_for(study, numbers, os.path.join(out, "figures"))
     total = {"preset": args.preset, "study": dataclasses.asdict(study), "seconds": seconds, **numbers}
